@@ -1,0 +1,1 @@
+"""The ``ceda`` command line."""

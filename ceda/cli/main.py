@@ -1,0 +1,124 @@
+"""``ceda`` console script: every command has ``--help``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from ceda.config import EnvConfig, apply_overrides, write_text_atomic
+from ceda.errors import CedaError
+
+app = typer.Typer(
+    help="CEDA: cooperative multi-drone medical delivery (environment, policies, evaluation).",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+ScenarioOpt = Annotated[str, typer.Option("--scenario", help="Named scenario (SPEC §7).")]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override a config field, e.g. --set env.p_fail=0.6 (repeatable)."),
+]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", help="YAML file with an 'env:' section (or env fields)."),
+]
+
+
+def build_env_config(
+    scenario: str, overrides: list[str] | None, config: Path | None = None
+) -> EnvConfig:
+    """Scenario, then a YAML file, then ``--set`` overrides (later wins)."""
+    cfg = EnvConfig.scenario(scenario)
+    if config is not None:
+        from ceda.config import load_yaml_mapping
+
+        data = load_yaml_mapping(config)
+        data = data.get("env", data)
+        cfg = apply_overrides(cfg, {f"env.{k}": v for k, v in data.items()}, prefix="env")
+    if overrides:
+        cfg = apply_overrides(cfg, overrides, prefix="env")
+    return cfg
+
+
+def _fail(exc: Exception) -> None:
+    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(2)
+
+
+@app.command("config")
+def config_cmd(
+    scenario: ScenarioOpt = "baseline",
+    set_: SetOpt = None,
+    config: ConfigOpt = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Write the YAML here instead of printing.")
+    ] = None,
+) -> None:
+    """Print (or save) the resolved environment config as YAML."""
+    import yaml
+
+    try:
+        cfg = build_env_config(scenario, set_, config)
+    except CedaError as exc:
+        _fail(exc)
+    text = yaml.safe_dump({"env": cfg.to_dict()}, sort_keys=False)
+    if out is None:
+        typer.echo(text, nl=False)
+    else:
+        write_text_atomic(out, text)
+        typer.echo(f"wrote {out}")
+
+
+@app.command("demo")
+def demo_cmd(
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes per policy.")] = 20,
+    seed: Annotated[
+        int, typer.Option(min=0, help="Seed of episode 0 (episode i uses seed+i).")
+    ] = 0,
+    scenario: ScenarioOpt = "baseline",
+    set_: SetOpt = None,
+) -> None:
+    """Run the heuristic policies on seeded episodes and print their metrics table."""
+    from ceda.cli.tables import comparison_table, print_table
+    from ceda.experiments.evaluate import run_episodes
+    from ceda.experiments.stats import summarize
+    from ceda.policies import make_policy
+
+    try:
+        cfg = build_env_config(scenario, set_)
+    except CedaError as exc:
+        _fail(exc)
+    summaries = {}
+    for name in ("random", "naive_nnpw"):
+        records = run_episodes(make_policy(name), cfg, episodes, seed=seed)
+        summaries[name] = summarize(records)
+    print_table(
+        comparison_table(
+            summaries,
+            title=f"{scenario}: {episodes} episodes, seeds {seed}..{seed + episodes - 1} "
+            "(mean ± 95% CI)",
+        )
+    )
+
+
+@app.command("bench")
+def bench_cmd(
+    quick: Annotated[bool, typer.Option(help="Fewer repeats and steps.")] = False,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write results as JSON.")] = None,
+) -> None:
+    """Measure environment steps per second (batched core and PettingZoo loop)."""
+    from ceda.bench import run_env_benchmark
+
+    run_env_benchmark(quick=quick, json_path=json_out)
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

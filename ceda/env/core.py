@@ -1,0 +1,500 @@
+"""The batched core: B worlds of SPEC §1–§5 held in NumPy arrays and stepped together.
+
+This is the single implementation of the world's rules; the PettingZoo wrapper, the
+baselines, the trainer and the flight coordinator all drive it rather than copy it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any, ClassVar, NamedTuple
+
+import numpy as np
+
+from ceda import rng as crng
+from ceda.config import EnvConfig
+from ceda.env import generator
+from ceda.env.metrics import episode_record
+from ceda.env.observation import ObservationBuilder, ObservationLayout
+from ceda.env.reward import REWARD_TERMS, StepEvents, compute_reward
+from ceda.env.types import ACTION_DELTAS, NUM_ACTIONS, Action, PatientStatus, Roster, WorldState
+from ceda.errors import CedaError
+from ceda.planning import GridGraph
+
+Seed = int | Sequence[int] | None
+
+
+_ROSTER_FIELDS = tuple(f.name for f in dataclasses.fields(Roster))
+_STATE_FIELDS = tuple(f.name for f in dataclasses.fields(WorldState) if f.name != "roster")
+
+
+class ActionError(CedaError, ValueError):
+    """Actions of the wrong shape, type or range."""
+
+
+class StepResult(NamedTuple):
+    obs: np.ndarray  # float32[B, N, D]
+    reward: np.ndarray  # float32[B, N]
+    terminated: np.ndarray  # bool[B]
+    truncated: np.ndarray  # bool[B]
+    info: dict[str, Any]
+
+
+class VecDroneDeliveryEnv:
+    """``num_envs`` independent worlds stepped with one call.
+
+    ``step(actions int[B, N])`` returns :class:`StepResult`. ``info`` holds
+    ``reward_terms`` ({term: float32[B, N]}), ``drone_done`` (bool[B, N]: landed or the
+    episode ended), ``episode_done`` (bool[B]) and ``metrics`` (a SPEC §5 record per
+    world whose episode ended this step, else ``None``). With ``autoreset`` a finished
+    world starts its next episode at once: ``obs`` then holds the new episode's first
+    observation and ``info["final_obs"]`` the last one of the old.
+
+    Seeding: ``reset(seed=s)`` gives world b the entropy ``(s, b)``; ``reset(seed=[s_0,
+    …])`` gives world b the entropy ``(s_b, 0)``. So a single world reset with seed
+    ``s_b`` replays world b exactly.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "ansi"]}
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        config: EnvConfig | None = None,
+        seed: Seed = None,
+        autoreset: bool = True,
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise CedaError(f"num_envs = {num_envs!r} must be an integer >= 1")
+        self.cfg = cfg = config if config is not None else EnvConfig()
+        if not isinstance(cfg, EnvConfig):
+            raise CedaError(f"config must be an EnvConfig, got {type(cfg).__name__}")
+        self.num_envs = num_envs
+        self.autoreset = autoreset
+        self.num_drones = cfg.num_drones
+        self.num_patients = cfg.num_patients
+        self.layout = ObservationLayout.from_config(cfg)
+        self.obs_dim = cfg.obs_dim
+        self.zones = np.asarray(cfg.zones, dtype=np.int64)  # [N, 2]
+        self._builder = ObservationBuilder(cfg)
+        self._pad = cfg.view_radius
+        self._fixed_map: np.ndarray | None = None
+        if not cfg.randomize_map:
+            self._fixed_map = generator.make_obstacle_map(cfg, np.random.default_rng(cfg.map_seed))
+        self.graphs: list[GridGraph] = []
+        self._rngs: list[np.random.Generator] = []
+        self.state: WorldState = self._allocate()
+        self._obs = np.zeros((num_envs, cfg.num_drones, cfg.obs_dim), dtype=np.float32)
+        self._needs_reset = True
+        self.reset(seed)
+
+    # ------------------------------------------------------------------ allocation
+
+    def _allocate(self) -> WorldState:
+        cfg, b, n, m = self.cfg, self.num_envs, self.cfg.num_drones, self.cfg.num_patients
+        hp, wp = cfg.height + 2 * self._pad, cfg.width + 2 * self._pad
+        z = np.zeros
+        roster = Roster(
+            spawn_step=z((b, m), np.int64),
+            cell=z((b, m, 2), np.int64),
+            triage=np.ones((b, m), np.int64),
+            decay_a=z((b, m)),
+            decay_b=z((b, m)),
+            theta_serious=z((b, m)),
+            theta_critical=z((b, m)),
+        )
+        return WorldState(
+            t=z(b, np.int64),
+            key=z(b, np.uint64),
+            obstacles=np.ones((b, hp, wp), bool),
+            wind=z((b, hp, wp), bool),
+            signal=z((b, hp, wp), bool),
+            wind_centres=z((b, cfg.num_wind_zones, 2), np.int64),
+            signal_centres=z((b, cfg.num_signal_zones, 2), np.int64),
+            pos=z((b, n, 2), np.int64),
+            battery=z((b, n)),
+            landed=z((b, n), bool),
+            roster=roster,
+            status=z((b, m), np.int8),
+            timer=z((b, m), np.int64),
+            weight=np.ones((b, m), np.int64),
+            value=z((b, m)),
+            survival=z((b, m)),
+            delivered_step=np.full((b, m), -1, np.int64),
+            delivered_survival=z((b, m)),
+            dist_prev=z((b, n), np.int64),
+            obstacle_collisions=z(b, np.int64),
+            drone_collisions=z(b, np.int64),
+            invalid_landings=z(b, np.int64),
+        )
+
+    # ------------------------------------------------------------------ reset
+
+    def reset(self, seed: Seed = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start a new episode in every world; returns ``(obs float32[B, N, D], info)``."""
+        b = self.num_envs
+        if seed is None:
+            entropy = np.random.SeedSequence().entropy
+            seeds = [np.random.SeedSequence((entropy, i)) for i in range(b)]
+        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            seeds = [np.random.SeedSequence((int(seed), i)) for i in range(b)]
+        else:
+            seq = list(seed)  # type: ignore[arg-type]
+            if len(seq) != b or not all(isinstance(v, (int, np.integer)) for v in seq):
+                raise CedaError(f"seed = {seed!r} must be an int or a list of {b} ints")
+            seeds = [np.random.SeedSequence((int(v), 0)) for v in seq]
+        if any(int(v) < 0 for v in np.atleast_1d(seed if seed is not None else 0)):
+            raise CedaError(f"seed = {seed!r} must be non-negative")
+        self._rngs = [np.random.Generator(np.random.PCG64(s)) for s in seeds]
+        self.graphs = [None] * b  # type: ignore[list-item]
+        self._held = np.zeros(b, dtype=bool)
+        self._reset_worlds(np.arange(b))
+        self._needs_reset = False
+        return self._obs.copy(), {}
+
+    def reset_worlds(self, worlds: Sequence[int], seeds: Sequence[int]) -> np.ndarray:
+        """Restart only ``worlds`` with episode seeds ``seeds`` (entropy ``(seed, 0)``, as a
+        single world reset with that seed); returns all observations ``float32[B, N, D]``."""
+        idx = np.asarray(worlds, dtype=np.int64).reshape(-1)
+        if len(idx) != len(seeds) or ((idx < 0) | (idx >= self.num_envs)).any():
+            raise CedaError(
+                f"worlds = {list(idx)} and seeds = {list(seeds)} must have equal lengths "
+                f"and worlds must lie in 0..{self.num_envs - 1}"
+            )
+        for e, sd in zip(idx, seeds):
+            if int(sd) < 0:
+                raise CedaError(f"seed = {sd!r} must be non-negative")
+            self._rngs[e] = np.random.Generator(
+                np.random.PCG64(np.random.SeedSequence((int(sd), 0)))
+            )
+        self._reset_worlds(idx)
+        self._held[idx] = False
+        self._needs_reset = bool(self._held.all())
+        return self._obs.copy()
+
+    def _reset_worlds(self, envs: np.ndarray) -> None:
+        cfg, s, p = self.cfg, self.state, self._pad
+        h, w = cfg.height, cfg.width
+        for e in envs:
+            rng = self._rngs[e]
+            s.key[e] = crng.episode_key(rng)
+            if self._fixed_map is not None:
+                obstacles = self._fixed_map
+            else:
+                obstacles = generator.make_obstacle_map(cfg, rng)
+            self.graphs[e] = GridGraph.for_map(obstacles)
+            s.obstacles[e] = True
+            s.obstacles[e, p : p + h, p : p + w] = obstacles
+            roster = generator.draw_roster(cfg, obstacles, rng)
+            for name, value in roster.items():
+                getattr(s.roster, name)[e] = value
+        s.t[envs] = 0
+        s.pos[envs] = self.zones[None]
+        s.battery[envs] = cfg.battery_capacity * cfg.initial_battery
+        s.landed[envs] = False
+        s.status[envs] = PatientStatus.PENDING
+        s.timer[envs] = 0
+        s.weight[envs] = s.roster.triage[envs]
+        s.value[envs] = 0.0
+        s.survival[envs] = 0.0
+        s.delivered_step[envs] = -1
+        s.delivered_survival[envs] = 0.0
+        s.obstacle_collisions[envs] = 0
+        s.drone_collisions[envs] = 0
+        s.invalid_landings[envs] = 0
+        self._spawn(envs)
+        self._refresh_hazards(envs)
+        s.dist_prev[envs] = self._target_distance()[envs]
+        sub = s.take(envs)
+        self._obs[envs] = self._builder.build(
+            sub, np.empty((len(envs), *self._obs.shape[1:]), np.float32)
+        )
+
+    # ------------------------------------------------------------------ world rules
+
+    def _spawn(self, envs: np.ndarray) -> None:
+        """Reveal roster patients whose spawn step is the world's current step."""
+        s, cfg = self.state, self.cfg
+        new = np.zeros_like(s.status, dtype=bool)
+        new[envs] = (s.status[envs] == PatientStatus.PENDING) & (
+            s.roster.spawn_step[envs] == s.t[envs, None]
+        )
+        if not new.any():
+            return
+        s.status[new] = PatientStatus.ACTIVE
+        s.timer[new] = cfg.t_max
+        s.weight[new] = s.roster.triage[new]
+        s.value[new] = np.inf
+        self._update_weights(new)
+
+    def _refresh_hazards(self, envs: np.ndarray) -> None:
+        """Re-place wind and low-signal zones on the paths drones need (SPEC §1)."""
+        cfg, s, p = self.cfg, self.state, self._pad
+        w, h = cfg.width, cfg.height
+        nw, ns = cfg.num_wind_zones, cfg.num_signal_zones
+        if nw + ns == 0 or len(envs) == 0:
+            return
+        zone_flat = self.zones[:, 1] * w + self.zones[:, 0]
+        for e in envs:
+            active = s.status[e] == PatientStatus.ACTIVE
+            pc = s.roster.cell[e][active]
+            airborne = ~s.landed[e]
+            dc = s.pos[e][airborne]
+            centres = generator.hazard_centres(
+                self.graphs[e],
+                pc[:, 1] * w + pc[:, 0],
+                dc[:, 1] * w + dc[:, 0],
+                zone_flat[airborne],
+                s.key[e],
+                int(s.t[e]),
+                nw + ns,
+            )
+            ys, xs = np.divmod(centres, w)
+            s.wind_centres[e] = np.stack([xs[:nw], ys[:nw]], -1)
+            s.signal_centres[e] = np.stack([xs[nw:], ys[nw:]], -1)
+        s.wind[envs, p : p + h, p : p + w] = generator.zone_masks(
+            s.wind_centres[envs], cfg.wind_radius, h, w
+        )
+        s.signal[envs, p : p + h, p : p + w] = generator.zone_masks(
+            s.signal_centres[envs], cfg.signal_radius, h, w
+        )
+
+    def _target_distance(self) -> np.ndarray:
+        """``D_t`` of SPEC §4: Manhattan distance to the nearest active patient, else home."""
+        s = self.state
+        d = np.abs(s.pos[:, :, None, :] - s.roster.cell[:, None, :, :]).sum(-1)  # [B, N, M]
+        active = (s.status == PatientStatus.ACTIVE)[:, None, :]
+        big = np.iinfo(np.int64).max // 4
+        nearest = np.where(active, d, big).min(axis=2)
+        home = np.abs(s.pos - self.zones[None]).sum(-1)
+        return np.where(active.any(axis=2), nearest, home)
+
+    def _cell_flags(self, grid: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        bi = np.arange(pos.shape[0])[:, None]
+        return grid[bi, pos[..., 1] + self._pad, pos[..., 0] + self._pad]
+
+    def _check_actions(self, actions: Any) -> np.ndarray:
+        a = np.asarray(actions)
+        shape = (self.num_envs, self.num_drones)
+        if a.shape != shape:
+            raise ActionError(f"actions have shape {a.shape}, expected {shape} (worlds, drones)")
+        if not np.issubdtype(a.dtype, np.integer):
+            if np.issubdtype(a.dtype, np.floating) and np.all(np.mod(a, 1) == 0):
+                a = a.astype(np.int64)
+            else:
+                raise ActionError(
+                    f"actions must be integers in [0, {NUM_ACTIONS - 1}], got {a.dtype}"
+                )
+        bad = (a < 0) | (a >= NUM_ACTIONS)
+        if bad.any():
+            i = tuple(int(v) for v in np.argwhere(bad)[0])
+            raise ActionError(
+                f"action {int(a[i])} at (world, drone) = {i} is out of range: "
+                f"allowed 0..{NUM_ACTIONS - 1}"
+            )
+        return a.astype(np.int64, copy=False)
+
+    def step(self, actions: Any) -> StepResult:
+        """Advance every world one step (the order of SPEC §2)."""
+        if self._needs_reset:
+            raise CedaError("step() called after the episode ended without autoreset: call reset()")
+        a = self._check_actions(actions)
+        held = self._held.copy()
+        snapshot = self._snapshot(held) if held.any() else None
+        cfg, s = self.cfg, self.state
+        b, n = a.shape
+        drones = np.arange(n)
+        t_col = s.t[:, None]
+        key_col = s.key[:, None]
+
+        # 1. landed drones do nothing
+        active_before = ~s.landed
+        moving = active_before & (a < Action.LAND)
+        # 2. stochastic move failures where the drone is (independent draws)
+        in_signal0 = self._cell_flags(s.signal, s.pos)
+        in_wind0 = self._cell_flags(s.wind, s.pos)
+        fail = (
+            in_signal0 & (crng.uniform(key_col, t_col, crng.STREAM_SIGNAL, drones) < cfg.p_fail)
+        ) | (in_wind0 & (crng.uniform(key_col, t_col, crng.STREAM_WIND, drones) < cfg.p_wind))
+        attempt = moving & ~fail
+        target = s.pos + ACTION_DELTAS[a] * attempt[..., None]
+        # 3. off-grid or obstacle: blocked, one obstacle collision
+        blocked = attempt & self._cell_flags(s.obstacles, target)  # padding marks off-grid
+        target = np.where(blocked[..., None], s.pos, target)
+        # 4. same target cell or swapped cells: both stay, one collision each
+        drone_hit = np.zeros((b, n), dtype=bool)
+        if n > 1:
+            pair = active_before[:, :, None] & active_before[:, None, :] & ~np.eye(n, dtype=bool)
+            swap = (
+                (target[:, :, None, :] == s.pos[:, None, :, :]).all(-1)
+                & (target[:, None, :, :] == s.pos[:, :, None, :]).all(-1)
+                & pair
+            )
+            for _ in range(n):
+                same = (target[:, :, None, :] == target[:, None, :, :]).all(-1) & pair
+                conflict = (same | swap).any(axis=2)
+                if not conflict.any():
+                    break
+                drone_hit |= conflict
+                target = np.where(conflict[..., None], s.pos, target)
+                swap = swap & ~conflict[:, :, None] & ~conflict[:, None, :]
+        s.pos = target
+        # 5. LAND on the own landing zone lands; anywhere else is invalid
+        land_cmd = active_before & (a == Action.LAND)
+        on_zone = (s.pos == self.zones[None]).all(-1)
+        landed_now = land_cmd & on_zone
+        invalid = land_cmd & ~on_zone
+        s.landed |= landed_now
+        airborne = ~s.landed
+        # 6. battery drain by the end-of-move cell
+        in_wind = self._cell_flags(s.wind, s.pos)
+        in_signal = self._cell_flags(s.signal, s.pos)
+        drain = np.where(in_wind, cfg.drain_wind, cfg.drain_base) * airborne
+        had_charge = s.battery > 0
+        s.battery = np.maximum(s.battery - drain, 0.0)
+        depleted = had_charge & (s.battery <= 0)
+        # 7. deliveries: an airborne drone on an active patient's cell
+        active_p = s.status == PatientStatus.ACTIVE
+        on_patient = (
+            (s.pos[:, :, None, :] == s.roster.cell[:, None, :, :]).all(-1)
+            & airborne[:, :, None]
+            & active_p[:, None, :]
+        )  # [B, N, M]
+        served = on_patient.any(axis=1)
+        # the monotone rule pays the running minimum of w·t_rem/T_max (SPEC §4)
+        value = s.value if cfg.monotone_delivery else s.weight * s.timer / cfg.t_max
+        delivery_value = (on_patient * value[:, None, :]).sum(axis=2)
+        if served.any():
+            s.status[served] = PatientStatus.DELIVERED
+            s.delivered_step[served] = np.broadcast_to(t_col + 1, served.shape)[served]
+            s.delivered_survival[served] = s.survival[served]
+            s.timer[served] = 0
+        # 8. timers, expiry, weights, spawning, hazards
+        still = s.status == PatientStatus.ACTIVE
+        s.timer -= still
+        expired = still & (s.timer <= 0)
+        s.status[expired] = PatientStatus.EXPIRED
+        alive = still & ~expired
+        s.t += 1
+        self._update_weights(alive)
+        self._spawn(np.arange(b))
+        refresh = np.flatnonzero(s.t % cfg.hazard_refresh == 0)
+        if refresh.size:
+            self._refresh_hazards(refresh)
+        # collision counters
+        collisions = blocked.astype(np.int64) + drone_hit
+        s.obstacle_collisions += blocked.sum(axis=1)
+        s.drone_collisions += drone_hit.sum(axis=1)
+        s.invalid_landings += invalid.sum(axis=1)
+
+        # reward (SPEC §4)
+        dist_now = self._target_distance()
+        if n > 1:
+            sep = np.abs(s.pos[:, :, None, :] - s.pos[:, None, :, :]).sum(-1)
+            others = airborne[:, None, :] & ~np.eye(n, dtype=bool)
+            close = ((sep < cfg.reward.close_radius) & others).any(axis=2)
+        else:
+            close = np.zeros((b, n), dtype=bool)
+        events = StepEvents(
+            active_before=active_before,
+            in_wind=in_wind,
+            in_signal=in_signal,
+            low_battery=s.battery < cfg.low_battery,
+            close=close,
+            dist_prev=s.dist_prev,
+            dist_now=dist_now,
+            delivery_value=delivery_value,
+            collisions=collisions,
+            depleted=depleted,
+            landed_now=landed_now,
+            invalid_land=invalid,
+            deaths=expired.sum(axis=1),
+        )
+        reward, terms = compute_reward(cfg.reward, events, n)
+        s.dist_prev = dist_now
+
+        # 9. termination and truncation
+        terminated = s.landed.all(axis=1) | (s.battery <= 0).any(axis=1)
+        truncated = (s.t >= cfg.horizon) & ~terminated
+
+        # observations: landed drones keep the observation of the step they landed on
+        frozen = ~active_before
+        prev = self._obs[frozen]
+        self._builder.build(s, self._obs)
+        self._obs[frozen] = prev
+
+        if snapshot is not None:  # finished worlds waiting for reset() do not move
+            self._restore(held, snapshot)
+            reward[held] = 0.0
+            for term in terms.values():
+                term[held] = 0.0
+            terminated[held] = False
+            truncated[held] = False
+        done = terminated | truncated
+
+        info: dict[str, Any] = {
+            "reward_terms": terms,
+            "held": held,
+            "drone_done": s.landed | done[:, None],
+            "episode_done": done,
+            "metrics": [None] * b,
+        }
+        if done.any():
+            ended = np.flatnonzero(done)
+            for e in ended:
+                info["metrics"][e] = episode_record(cfg, s, int(e))
+            info["final_obs"] = self._obs.copy()
+            if self.autoreset:
+                self._reset_worlds(ended)
+            else:
+                self._held |= done
+                self._needs_reset = bool(self._held.all())
+        return StepResult(self._obs.copy(), reward, terminated, truncated, info)
+
+    def _snapshot(self, worlds: np.ndarray) -> dict[str, np.ndarray]:
+        s = self.state
+        snap = {f: getattr(s, f)[worlds].copy() for f in _STATE_FIELDS}
+        snap.update({f"roster.{f}": getattr(s.roster, f)[worlds].copy() for f in _ROSTER_FIELDS})
+        snap["obs"] = self._obs[worlds].copy()
+        return snap
+
+    def _restore(self, worlds: np.ndarray, snap: dict[str, np.ndarray]) -> None:
+        s = self.state
+        for f in _STATE_FIELDS:
+            getattr(s, f)[worlds] = snap[f]
+        for f in _ROSTER_FIELDS:
+            getattr(s.roster, f)[worlds] = snap[f"roster.{f}"]
+        self._obs[worlds] = snap["obs"]
+
+    def _update_weights(self, alive: np.ndarray) -> None:
+        """Survival ``S = 1/(1+exp(a·t_elapsed − b))``; weights only escalate (SPEC §1)."""
+        s = self.state
+        r = s.roster
+        elapsed = (s.t[:, None] - r.spawn_step).astype(np.float64)
+        surv = 1.0 / (1.0 + np.exp(np.clip(r.decay_a * elapsed - r.decay_b, -700, 700)))
+        level = np.where(surv < r.theta_critical, 3, np.where(surv < r.theta_serious, 2, 1))
+        s.survival = np.where(alive, surv, s.survival)
+        s.weight = np.where(alive, np.maximum(s.weight, level), s.weight)
+        current = s.weight * s.timer / self.cfg.t_max
+        s.value = np.where(alive, np.minimum(s.value, current), s.value)
+
+    # ------------------------------------------------------------------ helpers
+
+    @property
+    def observations(self) -> np.ndarray:
+        """The current observations ``float32[B, N, D]`` (a copy)."""
+        return self._obs.copy()
+
+    def render(self, mode: str = "rgb_array", env_index: int = 0) -> Any:
+        from ceda.env import viewer
+
+        if mode == "rgb_array":
+            return viewer.render_rgb(self, env_index)
+        if mode == "ansi":
+            return viewer.render_ansi(self, env_index)
+        raise CedaError(f"render mode {mode!r} is not supported: choose 'rgb_array' or 'ansi'")
+
+    @staticmethod
+    def reward_term_names() -> tuple[str, ...]:
+        return REWARD_TERMS

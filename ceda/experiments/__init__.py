@@ -1,0 +1,1 @@
+"""Evaluation harness, statistics and the paper's experiments."""

@@ -1,0 +1,74 @@
+"""Heuristic policies that need no training."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ceda.env.types import Action, PatientStatus
+from ceda.policies.base import register
+
+if TYPE_CHECKING:
+    from ceda.env.core import VecDroneDeliveryEnv
+
+
+@register("random")
+class RandomPolicy:
+    """Uniform random actions from a seeded generator (a floor, not a baseline)."""
+
+    name = "random"
+
+    def __init__(self, seed: int = 0) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
+        pass
+
+    def act(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
+        return self._rng.integers(0, len(Action), size=obs.shape[:2], dtype=np.int64)
+
+
+def _moves_towards(env: VecDroneDeliveryEnv, target: np.ndarray) -> np.ndarray:
+    """Shortest-path first moves from each drone to ``target int[B, N, 2]``; LAND on arrival."""
+    s, w = env.state, env.cfg.width
+    src = s.pos[..., 1] * w + s.pos[..., 0]
+    dst = target[..., 1] * w + target[..., 0]
+    actions = np.full(src.shape, int(Action.LAND), dtype=np.int64)
+    for graph in {id(g): g for g in env.graphs}.values():
+        worlds = np.array([i for i, g in enumerate(env.graphs) if g is graph])
+        moves = graph.first_moves(src[worlds].reshape(-1), dst[worlds].reshape(-1))
+        sub = actions[worlds]
+        flat = sub.reshape(-1)
+        flat[moves >= 0] = moves[moves >= 0]
+        actions[worlds] = flat.reshape(sub.shape)
+    return actions
+
+
+@register("naive_nnpw")
+class NaiveNNPW:
+    """Naive Nearest Neighbour with Priority Weighting (paper §5.6): every drone chases
+    the active patient maximizing ``w / (d + ε)`` (``d`` the obstacle-aware path length),
+    with no coordination and no battery awareness; with none active it flies home and lands."""
+
+    name = "naive_nnpw"
+
+    def __init__(self, eps: float = 1.0) -> None:
+        self.eps = eps
+
+    def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
+        pass
+
+    def act(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
+        s, w = env.state, env.cfg.width
+        b, n = s.pos.shape[:2]
+        target = np.broadcast_to(env.zones[None], (b, n, 2)).copy()
+        active = s.status == PatientStatus.ACTIVE
+        for e in np.flatnonzero(active.any(axis=1)):
+            idx = np.flatnonzero(active[e])
+            cells = s.roster.cell[e, idx]
+            fields = env.graphs[e].distance_fields(cells[:, 1] * w + cells[:, 0])
+            d = fields[:, s.pos[e, :, 1] * w + s.pos[e, :, 0]].T  # [N, P]
+            score = s.weight[e, idx][None, :] / (d + self.eps)
+            target[e] = cells[np.argmax(score, axis=1)]
+        return _moves_towards(env, target)
