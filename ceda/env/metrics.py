@@ -2,13 +2,12 @@
 
 Weight classes use the patient's weight at delivery, at expiry or at episode end; a
 patient never spawned counts as unserved at its initial triage (SPEC §2 roster rule).
-Undefined ratios (no deliveries, no weight-3 patient) are NaN so that aggregation can
-skip them instead of inventing a value.
+Undefined ratios (no deliveries, no weight-3 patient) are ``None`` (JSON ``null``), so
+aggregation skips them instead of inventing a value, and records compare equal.
 """
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -43,10 +42,10 @@ METRIC_KEYS = (
 )
 
 
-def jain_index(rates: list[float]) -> float:
+def jain_index(rates: list[float]) -> float | None:
     """Jain's fairness index ``(Σx)² / (n Σx²)``; 1.0 when all rates are equal (incl. 0)."""
     if not rates:
-        return math.nan
+        return None
     x = np.asarray(rates, dtype=np.float64)
     sq = float((x**2).sum())
     if sq == 0.0:
@@ -75,10 +74,10 @@ def episode_record(cfg: EnvConfig, s: WorldState, b: int) -> dict[str, Any]:
             rates.append(d / (d + u))
     total_w = float(weight.sum())
     rec["utilization"] = rec["delivered"] / m
-    rec["eta"] = float(weight[delivered].sum()) / total_w if total_w > 0 else math.nan
+    rec["eta"] = float(weight[delivered].sum()) / total_w if total_w > 0 else None
     rec["objective"] = cfg.alpha * rec["utilization"] + (1 - cfg.alpha) * rec["eta"]
     w3 = rec["delivered_w3"] + rec["unserved_w3"]
-    rec["high_acuity_rate"] = rec["delivered_w3"] / w3 if w3 else math.nan
+    rec["high_acuity_rate"] = rec["delivered_w3"] / w3 if w3 else None
     landed = s.landed[b]
     rec["landed_all"] = float(landed.all())
     rec["landed"] = [float(v) for v in landed]
@@ -92,7 +91,7 @@ def episode_record(cfg: EnvConfig, s: WorldState, b: int) -> dict[str, Any]:
         rec["mean_latency"] = float(latency.mean())
         rec["mean_survival_at_delivery"] = float(s.delivered_survival[b][delivered].mean())
     else:
-        rec["mean_latency"] = math.nan
-        rec["mean_survival_at_delivery"] = math.nan
+        rec["mean_latency"] = None
+        rec["mean_survival_at_delivery"] = None
     rec["jain_fairness"] = jain_index(rates)
-    return rec
+    return {k: rec[k] for k in METRIC_KEYS}

@@ -26,7 +26,7 @@ from ceda.errors import CedaError
 class DroneDeliveryEnv(ParallelEnv):
     metadata: ClassVar[dict[str, Any]] = {
         "name": "ceda_drone_delivery_v0",
-        "render_modes": ["rgb_array", "ansi"],
+        "render_modes": ["human", "rgb_array", "ansi"],
         "render_fps": 4,
         "is_parallelizable": True,
     }
@@ -35,7 +35,7 @@ class DroneDeliveryEnv(ParallelEnv):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise CedaError(
                 f"render_mode = {render_mode!r} is not supported: "
-                "choose 'rgb_array', 'ansi' or None"
+                "choose 'human', 'rgb_array', 'ansi' or None"
             )
         self.config = config if config is not None else EnvConfig()
         self.render_mode = render_mode
@@ -61,8 +61,8 @@ class DroneDeliveryEnv(ParallelEnv):
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
-        if options:
-            raise CedaError(f"reset options {sorted(options)} are not supported (use the config)")
+        # no reset options are defined (the world is set by the config); like Gymnasium
+        # environments, unknown options are ignored
         if seed is None:
             seed = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
         self._obs, _ = self.core.reset(seed=[int(seed)])
@@ -109,6 +109,9 @@ class DroneDeliveryEnv(ParallelEnv):
 
     def render(self) -> np.ndarray | str | None:
         if self.render_mode is None:
+            return None
+        if self.render_mode == "human":  # the text map, printed to the terminal
+            print(self.core.render("ansi"), end="")
             return None
         return self.core.render(self.render_mode)
 
