@@ -1,0 +1,49 @@
+from __future__ import annotations
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from ceda.cli.main import app
+
+runner = CliRunner()
+
+
+@pytest.mark.parametrize("command", [[], ["config"], ["demo"], ["bench"]])
+def test_help(command):
+    result = runner.invoke(app, [*command, "--help"])
+    assert result.exit_code == 0, result.output
+    assert "Usage" in result.output
+
+
+def test_config_resolves_scenario_and_overrides(tmp_path):
+    out = tmp_path / "c.yaml"
+    result = runner.invoke(
+        app, ["config", "--scenario", "dense_patients", "--set", "env.p_fail=0.6", "--out", str(out)]
+    )
+    assert result.exit_code == 0, result.output
+    env = yaml.safe_load(out.read_text())["env"]
+    assert (env["n_init"], env["spawn_interval"], env["p_fail"]) == (6, 40, 0.6)
+    again = runner.invoke(app, ["config", "--config", str(out)])
+    assert yaml.safe_load(again.output)["env"] == env
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["config", "--set", "env.p_fail=7"], "env.p_fail = 7"),
+        (["config", "--set", "env.nope=1"], "unknown config key 'env.nope'"),
+        (["config", "--scenario", "moon"], "scenario = 'moon' is unknown"),
+    ],
+)
+def test_bad_input_is_a_clear_error(args, message):
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2
+    assert message in result.output
+    assert "Traceback" not in result.output
+
+
+def test_demo_prints_a_metrics_table():
+    result = runner.invoke(app, ["demo", "--episodes", "2", "--set", "env.horizon=60"])
+    assert result.exit_code == 0, result.output
+    assert "naive_nnpw" in result.output and "eta" in result.output
