@@ -192,6 +192,7 @@ class EnvConfig:
     def _check_landing_zones(self) -> None:
         zones = self.landing_zones
         if zones is None:
+            default_landing_zones(self.num_drones, self.width, self.height)  # raises if too many
             return
         if len(zones) != self.num_drones:
             raise ConfigError(
@@ -267,7 +268,7 @@ def _check_bool(name: str, value: object) -> None:
 def default_landing_zones(n: int, width: int, height: int) -> tuple[tuple[int, int], ...]:
     """Corners inset by 2 cells (SPEC: (2, 2) and (47, 47) for two drones on 50 × 50),
     then further cells along the diagonals for larger fleets."""
-    inset = 2 if min(width, height) > 4 else 0
+    inset = 2 if min(width, height) >= 10 else 0
     lo_x, hi_x, lo_y, hi_y = inset, width - 1 - inset, inset, height - 1 - inset
     corners = [(lo_x, lo_y), (hi_x, hi_y), (lo_x, hi_y), (hi_x, lo_y)]
     zones: list[tuple[int, int]] = []

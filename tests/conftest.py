@@ -36,7 +36,13 @@ def clear_patients(env: VecDroneDeliveryEnv) -> None:
 
 
 def place_patient(
-    env: VecDroneDeliveryEnv, j: int, x: int, y: int, weight: int = 1, timer: int = 250, world: int = 0
+    env: VecDroneDeliveryEnv,
+    j: int,
+    x: int,
+    y: int,
+    weight: int = 1,
+    timer: int = 250,
+    world: int = 0,
 ) -> None:
     s = env.state
     s.status[world, j] = PatientStatus.ACTIVE

@@ -19,7 +19,8 @@ def test_help(command):
 def test_config_resolves_scenario_and_overrides(tmp_path):
     out = tmp_path / "c.yaml"
     result = runner.invoke(
-        app, ["config", "--scenario", "dense_patients", "--set", "env.p_fail=0.6", "--out", str(out)]
+        app,
+        ["config", "--scenario", "dense_patients", "--set", "env.p_fail=0.6", "--out", str(out)],
     )
     assert result.exit_code == 0, result.output
     env = yaml.safe_load(out.read_text())["env"]

@@ -61,7 +61,7 @@ def test_overrides_parse_and_validate():
     assert cfg.p_fail == 0.6 and cfg.reward.goal == 10.0
     with pytest.raises(ConfigError, match=r"env\.p_fail = 1\.5 .*\[0\.0, 1\.0\]"):
         apply_overrides(EnvConfig(), ["env.p_fail=1.5"], prefix="env")
-    with pytest.raises(ConfigError, match="unknown config key 'env.p_fial'"):
+    with pytest.raises(ConfigError, match=r"unknown config key 'env\.p_fial'"):
         apply_overrides(EnvConfig(), ["env.p_fial=0.1"], prefix="env")
     with pytest.raises(ConfigError, match="key=value"):
         apply_overrides(EnvConfig(), ["env.p_fail"], prefix="env")
@@ -99,7 +99,7 @@ def test_reward_validation():
 def test_unknown_scenario_and_key():
     with pytest.raises(ConfigError, match="scenario = 'windy' is unknown: choose one of baseline"):
         EnvConfig.scenario("windy")
-    with pytest.raises(ConfigError, match="unknown config key 'env.colour'"):
+    with pytest.raises(ConfigError, match=r"unknown config key 'env\.colour'"):
         EnvConfig.from_dict({"colour": 1})
     with pytest.raises(ConfigError, match=r"env\.reward\.gaol"):
         EnvConfig.from_dict({"reward": {"gaol": 1}})

@@ -39,9 +39,15 @@ def test_map_fixed_per_map_seed_across_episodes():
 
 
 def test_impossible_obstacle_count_is_a_config_error():
-    cfg = EnvConfig(width=5, height=5, num_obstacles=15, num_patients=2, n_init=1,
-                    landing_zones=((0, 0), (4, 4)))
-    with pytest.raises(ConfigError, match="env.num_obstacles = 15 cannot be placed"):
+    cfg = EnvConfig(
+        width=5,
+        height=5,
+        num_obstacles=15,
+        num_patients=2,
+        n_init=1,
+        landing_zones=((0, 0), (4, 4)),
+    )
+    with pytest.raises(ConfigError, match=r"env\.num_obstacles = 15 cannot be placed"):
         VecDroneDeliveryEnv(1, cfg, seed=0)
 
 
@@ -54,7 +60,7 @@ def test_roster_cells_distinct_free_and_not_landing_zones():
         assert len(set(cells)) == len(cells)
         assert not any(grid[y, x] for x, y in cells)
         assert not set(cells) & set(cfg.zones)
-        assert ((r["theta_critical"] < r["theta_serious"] - cfg.theta_gap)).all()
+        assert (r["theta_critical"] < r["theta_serious"] - cfg.theta_gap).all()
         for k, (lo, hi) in enumerate(cfg.decay_a):
             a = r["decay_a"][r["triage"] == k + 1]
             assert ((a >= lo) & (a <= hi)).all()
@@ -117,5 +123,36 @@ def test_hazards_refresh_every_30_steps():
 def test_hazard_fallback_without_patients():
     grid = make_obstacle_map(EnvConfig(), np.random.default_rng(0))
     g = GridGraph(grid)
-    c = hazard_centres(g, np.zeros(0, int), np.zeros(0, int), np.zeros(0, int), np.uint64(1), 0, 4)
-    assert len(c) == 4 and not grid.reshape(-1)[c].any()
+    no = np.zeros((1, 2), bool)
+    c = hazard_centres(
+        g,
+        np.zeros((1, 2), int),
+        no,
+        np.array([[0, 1]]),
+        no,
+        np.array([0, 1]),
+        np.array([1], np.uint64),
+        np.array([0]),
+        4,
+    )
+    assert c.shape == (1, 4) and not grid.reshape(-1)[c].any()
+
+
+def test_hazards_follow_the_way_home_without_patients():
+    grid = np.zeros((10, 10), bool)
+    g = GridGraph(grid)
+    c = hazard_centres(
+        g,
+        np.zeros((1, 1), int),
+        np.zeros((1, 1), bool),
+        np.array([[99]]),
+        np.array([[True]]),
+        np.array([0]),
+        np.array([5], np.uint64),
+        np.array([30]),
+        6,
+    )
+    ys, xs = np.divmod(c[0], 10)
+    # the path from (9, 9) to (0, 0) runs down x = 9, then west along y = 0
+    # (ties break in the order UP, DOWN, LEFT, RIGHT)
+    assert all(x == 9 or y == 0 for x, y in zip(xs, ys))

@@ -20,7 +20,12 @@ def test_record_counts_classes_and_roster_rule():
     cfg = quiet_config(num_patients=4, n_init=0)
     env = VecDroneDeliveryEnv(1, cfg, seed=0, autoreset=False)
     s = env.state
-    s.status[0] = [PatientStatus.DELIVERED, PatientStatus.EXPIRED, PatientStatus.ACTIVE, PatientStatus.PENDING]
+    s.status[0] = [
+        PatientStatus.DELIVERED,
+        PatientStatus.EXPIRED,
+        PatientStatus.ACTIVE,
+        PatientStatus.PENDING,
+    ]
     s.weight[0] = [3, 2, 1, 1]
     s.roster.triage[0] = [1, 2, 1, 3]  # the pending patient counts at its triage, 3
     s.delivered_step[0, 0] = 40
@@ -30,7 +35,12 @@ def test_record_counts_classes_and_roster_rule():
     rec = episode_record(cfg, s, 0)
     assert tuple(rec) == METRIC_KEYS
     assert (rec["delivered"], rec["unserved"], rec["spawned"]) == (1, 3, 3)
-    assert (rec["delivered_w3"], rec["unserved_w3"], rec["unserved_w2"], rec["unserved_w1"]) == (1, 1, 1, 1)
+    assert (rec["delivered_w3"], rec["unserved_w3"], rec["unserved_w2"], rec["unserved_w1"]) == (
+        1,
+        1,
+        1,
+        1,
+    )
     assert rec["eta"] == pytest.approx(3 / 9)
     assert rec["utilization"] == 0.25
     assert rec["objective"] == pytest.approx(0.5 * 0.25 + 0.5 * 3 / 9)

@@ -23,7 +23,9 @@ def test_parallel_api():
 
 
 def test_parallel_api_three_drones_small_world():
-    cfg = quiet_config(num_drones=3, landing_zones=((0, 0), (9, 9), (0, 9)), num_patients=3, n_init=2)
+    cfg = quiet_config(
+        num_drones=3, landing_zones=((0, 0), (9, 9), (0, 9)), num_patients=3, n_init=2
+    )
     parallel_api_test(DroneDeliveryEnv(cfg), num_cycles=200)
 
 
@@ -32,7 +34,9 @@ def test_parallel_seed():
 
 
 def test_render_modes_through_aec():
-    render_test(lambda render_mode=None: parallel_to_aec(ceda.parallel_env(render_mode=render_mode)))
+    render_test(
+        lambda render_mode=None: parallel_to_aec(ceda.parallel_env(render_mode=render_mode))
+    )
 
 
 def test_rgb_image_shows_the_world():
@@ -53,12 +57,22 @@ def test_infos_carry_reward_terms_and_final_metrics():
     rng = np.random.default_rng(0)
     infos = {}
     while env.agents:
-        _, rewards, terms, truncs, infos = env.step({a: int(rng.integers(0, 4)) for a in env.agents})
+        _, rewards, _, truncs, infos = env.step({a: int(rng.integers(0, 4)) for a in env.agents})
         for agent, info in infos.items():
             assert set(info["reward_terms"]) == set(REWARD_TERMS)
             assert rewards[agent] == pytest.approx(
                 info["reward_terms"]["step_clipped"]
-                + sum(info["reward_terms"][k] for k in ("delivery", "crash", "battery_depleted", "land", "invalid_land", "death")),
+                + sum(
+                    info["reward_terms"][k]
+                    for k in (
+                        "delivery",
+                        "crash",
+                        "battery_depleted",
+                        "land",
+                        "invalid_land",
+                        "death",
+                    )
+                ),
                 abs=1e-4,
             )
     assert all(truncs.values())

@@ -45,7 +45,7 @@ def configs(draw) -> EnvConfig:
     )
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(cfg=configs(), seed=st.integers(0, 2**31), action_seed=st.integers(0, 2**31))
 def test_world_invariants(cfg: EnvConfig, seed: int, action_seed: int) -> None:
     b = 3
@@ -86,7 +86,9 @@ def test_world_invariants(cfg: EnvConfig, seed: int, action_seed: int) -> None:
         assert (s.landed[live] >= landed_before[live]).all()
         # patient status moves forward only; weights never fall, never below triage
         assert (s.status[live] >= status_before[live]).all()
-        terminal = (status_before == PatientStatus.DELIVERED) | (status_before == PatientStatus.EXPIRED)
+        terminal = (status_before == PatientStatus.DELIVERED) | (
+            status_before == PatientStatus.EXPIRED
+        )
         assert (s.status[live][terminal[live]] == status_before[live][terminal[live]]).all()
         assert (s.weight[live] >= weight_before[live]).all()
         assert (s.weight >= s.roster.triage).all() and (s.weight <= 3).all()
@@ -101,7 +103,10 @@ def test_world_invariants(cfg: EnvConfig, seed: int, action_seed: int) -> None:
             rec = res.info["metrics"][world]
             episodes += 1
             assert rec["delivered"] + rec["unserved"] == cfg.num_patients
-            assert sum(rec[f"delivered_w{c}"] + rec[f"unserved_w{c}"] for c in (1, 2, 3)) == cfg.num_patients
+            assert (
+                sum(rec[f"delivered_w{c}"] + rec[f"unserved_w{c}"] for c in (1, 2, 3))
+                == cfg.num_patients
+            )
             assert 0.0 <= rec["utilization"] <= 1.0
             assert rec["eta"] is None or 0.0 <= rec["eta"] <= 1.0
             assert rec["jain_fairness"] is None or 0.0 < rec["jain_fairness"] <= 1.0 + 1e-12

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -101,7 +103,7 @@ def test_all_landed_terminates():
 def test_horizon_truncates():
     env = VecDroneDeliveryEnv(1, quiet_config(horizon=5), seed=0, autoreset=False)
     clear_patients(env)
-    for k in range(5):
+    for _ in range(5):
         res = step(env, U, D)
     assert res.truncated[0] and not res.terminated[0]
     assert res.info["metrics"][0]["steps"] == 5
@@ -138,7 +140,7 @@ def test_monotone_rule_never_pays_more_later():
         literal = s.weight[0, 0] * s.timer[0, 0] / cfg.t_max
         assert s.value[0, 0] <= literal + 1e-12
     assert s.weight[0, 0] >= 2  # it did escalate
-    assert all(b <= a for a, b in zip(values, values[1:]))
+    assert all(b <= a for a, b in itertools.pairwise(values))
 
 
 def test_literal_rule_can_rise():
@@ -215,7 +217,7 @@ def test_failure_probability_matches_p_fail():
     clear_patients(env)
     env.state.signal[:] = True  # the padding is irrelevant: drones stay on the grid
     moved = 0
-    for k in range(20):
+    for _ in range(20):
         env.state.pos[:] = (5, 5)
         env.step(np.full((256, 1), U))
         moved += int((env.state.pos[:, 0, 1] == 6).sum())
@@ -241,12 +243,16 @@ def test_reward_terms_sum_to_reward(quiet_env):
     set_drones(env, (4, 4), (5, 6))
     res = step(env, U, U)
     terms = res.info["reward_terms"]
-    milestone = sum(terms[k] for k in ("delivery", "crash", "battery_depleted", "land", "invalid_land", "death"))
+    milestone = sum(
+        terms[k] for k in ("delivery", "crash", "battery_depleted", "land", "invalid_land", "death")
+    )
     np.testing.assert_allclose(terms["step_clipped"] + milestone, res.reward, atol=1e-5)
     # drone 0 closer to the patient (D 3 -> 2): shaping +0.5; drones within distance < 4
     assert terms["shaping"][0, 0] == pytest.approx(0.5)
     assert terms["closeness"][0].tolist() == [-0.5, -0.5]
-    step_sum = sum(terms[k] for k in ("time", "clean", "shaping", "wind", "signal", "low_battery", "closeness"))
+    step_sum = sum(
+        terms[k] for k in ("time", "clean", "shaping", "wind", "signal", "low_battery", "closeness")
+    )
     np.testing.assert_allclose(terms["step_clipped"], np.clip(step_sum, -1, 1), atol=1e-6)
 
 

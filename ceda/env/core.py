@@ -236,23 +236,25 @@ class VecDroneDeliveryEnv:
         if nw + ns == 0 or len(envs) == 0:
             return
         zone_flat = self.zones[:, 1] * w + self.zones[:, 0]
+        by_graph: dict[int, list[int]] = {}
         for e in envs:
-            active = s.status[e] == PatientStatus.ACTIVE
-            pc = s.roster.cell[e][active]
-            airborne = ~s.landed[e]
-            dc = s.pos[e][airborne]
+            by_graph.setdefault(id(self.graphs[e]), []).append(int(e))
+        for group in by_graph.values():
+            g = np.array(group)
             centres = generator.hazard_centres(
-                self.graphs[e],
-                pc[:, 1] * w + pc[:, 0],
-                dc[:, 1] * w + dc[:, 0],
-                zone_flat[airborne],
-                s.key[e],
-                int(s.t[e]),
+                self.graphs[group[0]],
+                s.roster.cell[g, :, 1] * w + s.roster.cell[g, :, 0],
+                s.status[g] == PatientStatus.ACTIVE,
+                s.pos[g, :, 1] * w + s.pos[g, :, 0],
+                ~s.landed[g],
+                zone_flat,
+                s.key[g],
+                s.t[g],
                 nw + ns,
             )
             ys, xs = np.divmod(centres, w)
-            s.wind_centres[e] = np.stack([xs[:nw], ys[:nw]], -1)
-            s.signal_centres[e] = np.stack([xs[nw:], ys[nw:]], -1)
+            s.wind_centres[g] = np.stack([xs[:, :nw], ys[:, :nw]], -1)
+            s.signal_centres[g] = np.stack([xs[:, nw:], ys[:, nw:]], -1)
         s.wind[envs, p : p + h, p : p + w] = generator.zone_masks(
             s.wind_centres[envs], cfg.wind_radius, h, w
         )

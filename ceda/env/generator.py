@@ -118,42 +118,65 @@ def draw_roster(cfg: EnvConfig, obstacles: np.ndarray, rng: np.random.Generator)
 def hazard_centres(
     graph: GridGraph,
     patient_cells: np.ndarray,
+    active: np.ndarray,
     drone_cells: np.ndarray,
+    airborne: np.ndarray,
     zone_cells: np.ndarray,
-    key: np.uint64,
-    t: int,
+    keys: np.ndarray,
+    t: np.ndarray,
     num_zones: int,
 ) -> np.ndarray:
-    """Centres (flat cells) of ``num_zones`` hazard zones sampled on shortest paths.
+    """Centres (flat cells) of ``num_zones`` hazard zones for K worlds sharing ``graph``.
 
-    Paths join consecutive active patients (roster order) and each airborne drone to
-    its nearest active patient, so hazards sit where drones need to fly (SPEC §1). With
-    no active patient the paths home of the airborne drones are used; with no airborne
-    drone either, any free cell.
+    Inputs per world: roster cells ``int[K, M]`` with ``active bool[K, M]``, drone cells
+    ``int[K, N]`` with ``airborne bool[K, N]``, landing zones ``int[N]``, episode keys and
+    steps ``[K]``. Returns ``int64[K, num_zones]``.
+
+    Centres are drawn uniformly from the cells of shortest paths joining consecutive
+    active patients (roster order) and each airborne drone to its nearest active patient,
+    so hazards sit where drones need to fly (SPEC §1). A world with no active patient uses
+    the paths home of its airborne drones; with no airborne drone either, any free cell.
     """
+    k, m = active.shape
     if num_zones == 0:
-        return np.zeros(0, dtype=np.int64)
-    sources: list[int] = []
-    targets: list[int] = []
-    if len(patient_cells):
-        sources += list(patient_cells[:-1])
-        targets += list(patient_cells[1:])
-        if len(drone_cells):
-            fields = graph.distance_fields(patient_cells)  # [P, cells]
-            nearest = np.argmin(fields[:, drone_cells], axis=0)
-            sources += list(drone_cells)
-            targets += list(patient_cells[nearest])
-    elif len(drone_cells):
-        sources += list(drone_cells)
-        targets += list(zone_cells)
-    cells = np.zeros(0, dtype=np.int64)
-    if sources:
-        path, valid = graph.paths(np.array(sources), np.array(targets))
-        cells = np.unique(path[valid])
-    if cells.size == 0:
-        cells = np.flatnonzero(~graph.obstacles.reshape(-1))
-    u = crng.uniform(key, t, crng.STREAM_HAZARD, np.arange(num_zones))
-    return cells[np.minimum((u * cells.size).astype(np.int64), cells.size - 1)]
+        return np.zeros((k, 0), dtype=np.int64)
+    n = drone_cells.shape[1]
+    worlds = np.arange(k)
+    # consecutive active patients: active ones first, in roster order
+    order = np.argsort(~active, axis=1, kind="stable")
+    cells_sorted = np.take_along_axis(patient_cells, order, axis=1)
+    count = active.sum(axis=1)
+    pair = np.arange(m - 1)[None, :] < (count - 1)[:, None]  # [K, M-1]
+    src = [cells_sorted[:, :-1][pair]]
+    dst = [cells_sorted[:, 1:][pair]]
+    owner = [np.broadcast_to(worlds[:, None], pair.shape)[pair]]
+    # each airborne drone to its nearest active patient (path length)
+    has_patient = count > 0
+    if active.any():
+        fields = graph.distance_fields(patient_cells[active])  # [P, cells]
+        dist = np.full((k, m, n), np.iinfo(np.int32).max, dtype=np.int64)
+        dist[active] = fields[np.arange(len(fields))[:, None], drone_cells[np.nonzero(active)[0]]]
+        nearest = np.take_along_axis(patient_cells, np.argmin(dist, axis=1), axis=1)  # [K, N]
+        chase = airborne & has_patient[:, None]
+        src.append(drone_cells[chase])
+        dst.append(nearest[chase])
+        owner.append(np.broadcast_to(worlds[:, None], chase.shape)[chase])
+    home = airborne & ~has_patient[:, None]
+    src.append(drone_cells[home])
+    dst.append(np.broadcast_to(zone_cells[None, :], home.shape)[home])
+    owner.append(np.broadcast_to(worlds[:, None], home.shape)[home])
+    path, valid = graph.paths(np.concatenate(src), np.concatenate(dst))
+    on_path = np.zeros((k, graph.size), dtype=bool)
+    rows = np.broadcast_to(np.concatenate(owner)[:, None], path.shape)
+    on_path[rows[valid], path[valid]] = True
+    empty = ~on_path.any(axis=1)
+    on_path[empty] = ~graph.obstacles.reshape(-1)
+    # the k-th path cell (in cell order) for a counter-based uniform draw per zone
+    total = on_path.sum(axis=1)
+    u = crng.uniform(keys[:, None], t[:, None], crng.STREAM_HAZARD, np.arange(num_zones)[None, :])
+    kth = np.minimum((u * total[:, None]).astype(np.int64), total[:, None] - 1)  # [K, Z]
+    cum = np.cumsum(on_path, axis=1)
+    return np.stack([np.searchsorted(cum[i], kth[i] + 1) for i in range(k)]).astype(np.int64)
 
 
 def zone_masks(centres: np.ndarray, radius: int, height: int, width: int) -> np.ndarray:
