@@ -93,7 +93,7 @@ def demo_cmd(
     except CedaError as exc:
         _fail(exc)
     summaries = {}
-    for name in ("random", "naive_nnpw"):
+    for name in ("random", "naive_nnpw", "smart_edf", "smart_nnpw"):
         records = run_episodes(make_policy(name), cfg, episodes, seed=seed)
         summaries[name] = summarize(records)
     print_table(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
+from collections.abc import Callable
 from typing import ClassVar
 
 import numpy as np
@@ -20,6 +21,25 @@ UNREACHABLE = np.int32(1 << 20)
 
 # action order of the environment: UP (y+1), DOWN (y-1), LEFT (x-1), RIGHT (x+1)
 MOVES = np.array([[0, 1], [0, -1], [-1, 0], [1, 0]], dtype=np.int64)
+
+
+def cached_fields(
+    cache: dict[int, np.ndarray],
+    targets: np.ndarray,
+    compute: Callable[[list[int]], np.ndarray],
+    width: int,
+    dtype: type,
+) -> np.ndarray:
+    """Rows of per-target fields ``[K, width]``, computing only targets not in ``cache``."""
+    targets = np.asarray(targets, dtype=np.int64).reshape(-1)
+    missing = sorted({int(t) for t in targets} - cache.keys())
+    if missing:
+        for t, row in zip(missing, compute(missing)):
+            row.setflags(write=False)
+            cache[t] = row
+    if len(targets) == 0:
+        return np.zeros((0, width), dtype=dtype)
+    return np.stack([cache[int(t)] for t in targets])
 
 
 class GridGraph:
@@ -76,20 +96,16 @@ class GridGraph:
 
         The last column (the sentinel) is UNREACHABLE; obstacle cells are UNREACHABLE.
         """
-        targets = np.asarray(targets, dtype=np.int64).reshape(-1)
-        missing = sorted({int(t) for t in targets} - self._fields.keys())
-        if missing:
-            d = shortest_path(self._graph, unweighted=True, directed=True, indices=missing)
-            d = np.atleast_2d(d)
+
+        def compute(missing: list[int]) -> np.ndarray:
+            # undirected graph: the distance from the target equals the distance to it
+            d = np.atleast_2d(
+                shortest_path(self._graph, unweighted=True, directed=True, indices=missing)
+            )
             d = np.where(np.isfinite(d), d, UNREACHABLE).astype(np.int32)
-            d = np.concatenate([d, np.full((len(missing), 1), UNREACHABLE, np.int32)], axis=1)
-            # undirected graph: distance from target equals distance to target
-            for t, row in zip(missing, d):
-                row.setflags(write=False)
-                self._fields[t] = row
-        if len(targets) == 0:
-            return np.zeros((0, self.size + 1), dtype=np.int32)
-        return np.stack([self._fields[int(t)] for t in targets])
+            return np.concatenate([d, np.full((len(missing), 1), UNREACHABLE, np.int32)], axis=1)
+
+        return cached_fields(self._fields, targets, compute, self.size + 1, np.int32)
 
     def distance(self, source: int, target: int) -> int:
         return int(self.distance_fields(np.array([target]))[0, source])

@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from ceda.planning.grid import MOVES, GridGraph
+from ceda.planning.grid import MOVES, GridGraph, cached_fields
 
 
 class CostField:
@@ -40,16 +40,12 @@ class CostField:
     def fields(self, targets: np.ndarray) -> np.ndarray:
         """``float64[K, H*W + 1]``: cost from every cell to each target (inf if unreachable;
         the last, sentinel column is inf)."""
-        targets = np.asarray(targets, dtype=np.int64).reshape(-1)
-        missing = sorted({int(t) for t in targets} - self._fields.keys())
-        if missing:
+
+        def compute(missing: list[int]) -> np.ndarray:
             d = np.atleast_2d(dijkstra(self._reverse, directed=True, indices=missing))
-            d = np.concatenate([d, np.full((len(missing), 1), np.inf)], axis=1)
-            for t, row in zip(missing, d):
-                self._fields[t] = row
-        if len(targets) == 0:
-            return np.zeros((0, self.graph.size + 1))
-        return np.stack([self._fields[int(t)] for t in targets])
+            return np.concatenate([d, np.full((len(missing), 1), np.inf)], axis=1)
+
+        return cached_fields(self._fields, targets, compute, self.graph.size + 1, np.float64)
 
     def first_moves(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
         """Best first move (0–3, UP DOWN LEFT RIGHT) from each source towards its target;
