@@ -9,7 +9,7 @@ from ceda.cli.main import app
 runner = CliRunner()
 
 
-@pytest.mark.parametrize("command", [[], ["config"], ["demo"], ["bench"]])
+@pytest.mark.parametrize("command", [[], ["config"], ["demo"], ["bench"], ["evaluate"]])
 def test_help(command):
     result = runner.invoke(app, [*command, "--help"])
     assert result.exit_code == 0, result.output
@@ -48,3 +48,41 @@ def test_demo_prints_a_metrics_table():
     result = runner.invoke(app, ["demo", "--episodes", "2", "--set", "env.horizon=60"])
     assert result.exit_code == 0, result.output
     assert "naive_nnpw" in result.output and "eta" in result.output
+
+
+def test_evaluate_writes_json_with_spec_records(tmp_path):
+    import json
+
+    from ceda.env import METRIC_KEYS
+
+    out = tmp_path / "e.json"
+    args = ["evaluate", "--policy", "smart_edf", "--episodes", "3", "--seed", "5"]
+    result = runner.invoke(app, [*args, "--set", "env.horizon=80", "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    data = json.loads(out.read_text())
+    assert data["policy"] == "smart_edf" and data["scenario"] == "baseline"
+    assert data["config"]["horizon"] == 80
+    assert len(data["episodes"]) == 3 and tuple(data["episodes"][0]) == METRIC_KEYS
+    assert set(data["summary"]["eta"]) >= {"mean", "ci95_low", "ci95_high"}
+    # the same seeds give the same episodes
+    again = runner.invoke(app, [*args, "--set", "env.horizon=80", "--json", str(out)])
+    assert again.exit_code == 0 and json.loads(out.read_text())["episodes"] == data["episodes"]
+
+
+def test_evaluate_compare_and_unknown_policy():
+    result = runner.invoke(
+        app,
+        [
+            "evaluate",
+            "--compare",
+            "random,naive_nnpw",
+            "--episodes",
+            "2",
+            "--set",
+            "env.horizon=40",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert "random" in result.output and "naive_nnpw" in result.output
+    bad = runner.invoke(app, ["evaluate", "--policy", "nope"])
+    assert bad.exit_code == 2 and "policy 'nope' is unknown" in bad.output

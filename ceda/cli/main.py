@@ -105,6 +105,91 @@ def demo_cmd(
     )
 
 
+def _clean(value: object) -> object:
+    """JSON-safe copy: NaN becomes null."""
+    if isinstance(value, float) and value != value:
+        return None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_clean(v) for v in value]
+    return value
+
+
+@app.command("evaluate")
+def evaluate_cmd(
+    policy: Annotated[str, typer.Option(help="Policy name (see --list).")] = "smart_edf",
+    scenario: ScenarioOpt = "baseline",
+    episodes: Annotated[int, typer.Option(min=1, help="Number of episodes.")] = 20,
+    seed: Annotated[
+        int, typer.Option(min=0, help="Seed of episode 0 (episode i uses seed+i).")
+    ] = 0,
+    set_: SetOpt = None,
+    compare: Annotated[
+        str | None, typer.Option(help="Comma-separated policies to run side by side.")
+    ] = None,
+    num_envs: Annotated[int, typer.Option(min=1, help="Worlds stepped in parallel.")] = 8,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the results here.")] = None,
+    list_: Annotated[bool, typer.Option("--list", help="List the policies and exit.")] = False,
+) -> None:
+    """Run seeded episodes of one or more policies; print SPEC §5 metrics with 95% CIs."""
+    import json
+
+    from rich.progress import Progress
+
+    from ceda.cli.tables import comparison_table, metric_table, print_table
+    from ceda.experiments.evaluate import run_episodes
+    from ceda.experiments.stats import summarize
+    from ceda.policies import available, make_policy
+
+    if list_:
+        typer.echo("\n".join(available()))
+        return
+    names = [n.strip() for n in compare.split(",") if n.strip()] if compare else [policy]
+    try:
+        cfg = build_env_config(scenario, set_)
+        policies = {name: make_policy(name) for name in names}
+    except CedaError as exc:
+        _fail(exc)
+    results: dict[str, dict] = {}
+    with Progress(transient=True) as progress:
+        for name, pol in policies.items():
+            task = progress.add_task(f"{name}", total=episodes)
+            records = run_episodes(
+                pol,
+                cfg,
+                episodes,
+                seed=seed,
+                num_envs=num_envs,
+                on_episode=lambda i, r, task=task: progress.advance(task),
+            )
+            results[name] = {"episodes": records, "summary": summarize(records)}
+    title = f"{scenario}: {episodes} episodes, seeds {seed}..{seed + episodes - 1} (mean ± 95% CI)"
+    if len(names) == 1:
+        print_table(metric_table(results[names[0]]["summary"], title=f"{names[0]} on {title}"))
+    else:
+        print_table(comparison_table({n: r["summary"] for n, r in results.items()}, title=title))
+    if json_out is not None:
+        if len(names) == 1:
+            payload = {
+                "policy": names[0],
+                "scenario": scenario,
+                "config": cfg.to_dict(),
+                "seed": seed,
+                **results[names[0]],
+            }
+        else:
+            payload = {
+                "policies": names,
+                "scenario": scenario,
+                "config": cfg.to_dict(),
+                "seed": seed,
+                "results": results,
+            }
+        write_text_atomic(json_out, json.dumps(_clean(payload), indent=1, allow_nan=False))
+        typer.echo(f"wrote {json_out}")
+
+
 @app.command("bench")
 def bench_cmd(
     quick: Annotated[bool, typer.Option(help="Fewer repeats and steps.")] = False,
