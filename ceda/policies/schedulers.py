@@ -138,11 +138,9 @@ class SmartScheduler:
             event = s.status[e].tobytes() + self._returning[e].tobytes()
             keep = self._events.get(e) == event
             self._events[e] = event
-            claimed = np.full(n, -1)
+            claimed = np.full(n, -1)  # roster index of each drone's claim, -1 for none
             if keep:
-                roster = self._claims[e]
-                held = free & (roster >= 0)
-                claimed[held] = np.searchsorted(active, roster[held])
+                claimed = np.where(free, self._claims[e], -1)
             elif active.size and free.any():
                 cells = s.roster.cell[e, active]
                 pc = cells[:, 1] * w + cells[:, 0]
@@ -156,14 +154,12 @@ class SmartScheduler:
                     & (s.t[e] + cost + self.safety * home_steps.max() < cfg.horizon)
                 )
                 key = priority(self.rule, cost, s.timer[e, active], s.weight[e, active])
-                claimed = greedy_claims(np.where(feasible, key, np.inf))
+                column = greedy_claims(np.where(feasible, key, np.inf))
+                claimed = np.where(column >= 0, active[np.maximum(column, 0)], -1)
+            self._claims[e] = claimed
             has = claimed >= 0
-            if has.any():
-                cells = s.roster.cell[e, active[claimed[has]]]
-                target[has] = cells[:, 1] * w + cells[:, 0]
-            self._claims[e] = np.where(
-                has, active[np.maximum(claimed, 0)] if active.size else -1, -1
-            )
+            cells = s.roster.cell[e, claimed[has]]
+            target[has] = cells[:, 1] * w + cells[:, 0]
             pending = (s.status[e] == PatientStatus.PENDING).any()
             idle = free & (claimed < 0) & (pending | (active.size > 0))
             moves = steps_f.first_moves(here, target)
