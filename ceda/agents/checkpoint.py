@@ -28,7 +28,9 @@ class CheckpointError(CedaError):
     """A checkpoint that is missing, corrupted or does not fit the config."""
 
 
-def signature(env: EnvConfig, hidden: tuple[int, ...], dueling: bool) -> dict[str, Any]:
+def signature(
+    env: EnvConfig, hidden: tuple[int, ...], dueling: bool, num_actions: int = NUM_ACTIONS
+) -> dict[str, Any]:
     """What a network's weights depend on."""
     return {
         "num_drones": env.num_drones,
@@ -36,7 +38,7 @@ def signature(env: EnvConfig, hidden: tuple[int, ...], dueling: bool) -> dict[st
         "view_size": env.view_size,
         "obs_dim": env.obs_dim,
         "input_dim": env.num_drones * env.obs_dim,
-        "num_actions": NUM_ACTIONS,
+        "num_actions": int(num_actions),
         "hidden": [int(h) for h in hidden],
         "dueling": bool(dueling),
     }

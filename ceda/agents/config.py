@@ -22,7 +22,7 @@ from ceda.config import (
 from ceda.errors import ConfigError
 
 PRESET_DIR = Path(__file__).with_name("presets")
-PRESETS = ("paper", "improved")
+PRESETS = ("paper", "improved", "targets")
 
 
 def _check(name: str, value: float, low: float, high: float = math.inf) -> None:
@@ -64,12 +64,21 @@ class TrainConfig:
     # beyond the paper: never choose (or bootstrap through) a move the drone's own obstacle
     # view shows blocked, or LAND away from its landing zone (ceda/agents/masking.py)
     mask_actions: bool = False
+    # what the network's outputs mean (ceda/agents/actions.py): "primitive" moves (the
+    # paper) or "targets" (a patient slot, wait at home, land; flown by the baselines'
+    # hazard-aware path follower), beyond the paper
+    action_space: Literal["primitive", "targets"] = "primitive"
     grad_clip: float = 1.0
     target_update_episodes: int = 10  # K, hard copy every K finished episodes
     # exploration: exponential from eps_start to eps_end over eps_fraction of the episodes
     eps_start: float = 1.0
     eps_end: float = 0.05
     eps_fraction: float = 0.95
+    # beyond the paper: an exploratory choice is held for a geometric number of steps with
+    # this mean (temporally extended ε-greedy), or until it turns illegal; 1 is the
+    # paper's one-step ε-greedy. Target choices need it: one random target per step only
+    # dithers around the start cell
+    explore_hold: float = 1.0
     # bookkeeping
     eval_every: int = 200  # episodes between greedy evaluations (0: only at the end)
     eval_episodes: int = 20
@@ -111,6 +120,16 @@ class TrainConfig:
         _check("eps_start", self.eps_start, 0.0, 1.0)
         _check("eps_end", self.eps_end, 0.0, self.eps_start)
         _check("eps_fraction", self.eps_fraction, 1e-9, 1.0)
+        _check("explore_hold", self.explore_hold, 1.0, 10_000.0)
+        if self.action_space not in ("primitive", "targets"):
+            raise ConfigError(
+                f"action_space = {self.action_space!r} is unknown: choose primitive or targets"
+            )
+        if self.mask_actions and self.action_space != "primitive":
+            raise ConfigError(
+                "mask_actions = true applies to action_space = primitive only "
+                "(target choices are always masked to active patients)"
+            )
         if not self.hidden or any(isinstance(h, bool) or h < 1 for h in self.hidden):
             raise ConfigError(f"hidden = {self.hidden!r} must be a list of sizes >= 1")
         if self.batch_size > self.buffer_size:

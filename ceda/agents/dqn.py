@@ -8,11 +8,13 @@ network's argmax. ``ℓ`` is the square (paper) or the Huber loss.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 from torch import nn
 
-from ceda.agents.masking import legal_actions_torch, masked
+from ceda.agents.masking import masked
 from ceda.agents.network import QNetwork
 from ceda.agents.replay import Batch
 
@@ -83,14 +85,12 @@ def update(
     double: bool = False,
     loss_kind: str = "mse",
     grad_clip: float = 1.0,
-    legal_slots: torch.Tensor | None = None,
+    legal_fn: Callable[[torch.Tensor], torch.Tensor | None] | None = None,
 ) -> dict[str, float]:
-    """One Adam step on a sampled batch; returns the logged quantities. ``legal_slots``
-    (:func:`ceda.agents.masking.neighbour_slots`) turns on legal-action masking."""
+    """One Adam step on a sampled batch; returns the logged quantities. ``legal_fn``
+    (an action space's ``legal_torch``) restricts the bootstrap to legal next actions."""
     t = to_tensors(batch)
-    legal = None
-    if legal_slots is not None:
-        legal = legal_actions_torch(t["next_obs"], legal_slots)
+    legal = legal_fn(t["next_obs"]) if legal_fn is not None else None
     y = td_targets(
         online, target, t["next_obs"], t["reward"], t["done"], t["discount"], double, legal
     )

@@ -13,14 +13,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
 
 from ceda import rng as crng
+from ceda.agents.actions import ACTION_SPACES, make_action_space, num_outputs
 from ceda.agents.checkpoint import check_signature, load_checkpoint, signature
-from ceda.agents.masking import legal_actions, masked
+from ceda.agents.masking import masked
 from ceda.agents.network import QNetwork
 from ceda.config import EnvConfig
 from ceda.env.observation import ObservationLayout, joint_observations
@@ -45,6 +46,7 @@ class CedaPolicy:
         seed: int = 0,
         name: str = "ceda",
         mask_actions: bool = False,
+        action_space: str = "primitive",
     ) -> None:
         if execution not in EXECUTIONS:
             raise CedaError(f"execution {execution!r} is unknown: choose one of {EXECUTIONS}")
@@ -55,7 +57,13 @@ class CedaPolicy:
         self.ablate = tuple(ablate)
         self.epsilon = epsilon
         self.name = name
+        if action_space not in ACTION_SPACES:
+            raise CedaError(
+                f"action_space {action_space!r} is unknown: choose one of {ACTION_SPACES}"
+            )
         self.mask_actions = mask_actions
+        self.action_space = action_space
+        self._space: Any = None  # built on the first reset (it needs the layout)
         self._rng = np.random.default_rng(seed)
         self._mask: np.ndarray | None = None
         self._seen: np.ndarray | None = None  # [B, receiver, sender, D]
@@ -72,8 +80,11 @@ class CedaPolicy:
     ) -> CedaPolicy:
         data = load_checkpoint(path)
         sig = data["signature"]
+        space = str(data["config"].get("action_space", "primitive"))
         if env_config is not None:
-            check_signature(data, signature(env_config, sig["hidden"], sig["dueling"]), path)
+            outputs = num_outputs(space, env_config.num_patients)
+            expected = signature(env_config, sig["hidden"], sig["dueling"], outputs)
+            check_signature(data, expected, path)
         net = QNetwork(sig["input_dim"], sig["hidden"], sig["num_actions"], sig["dueling"])
         try:
             net.load_state_dict(data["model"])
@@ -81,9 +92,19 @@ class CedaPolicy:
             raise CedaError(f"checkpoint {str(path)!r}: weights do not fit: {exc}") from None
         label = Path(path).parent.name or Path(path).stem
         mask = bool(data["config"].get("mask_actions", False))
-        return cls(net, execution, ablate, name=f"ceda[{label}:{execution}]", mask_actions=mask)
+        return cls(
+            net,
+            execution,
+            ablate,
+            name=f"ceda[{label}:{execution}]",
+            mask_actions=mask,
+            action_space=space,
+        )
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
+        if self._space is None:
+            self._space = make_action_space(self.action_space, env.layout, self.mask_actions)
+        self._space.reset(env, worlds)
         if self.ablate:
             self._mask = ObservationLayout.from_config(env.cfg).mask(*self.ablate)
         if self.execution != "decentralized":
@@ -136,10 +157,19 @@ class CedaPolicy:
         x = self.joint(obs, env)
         with torch.no_grad():
             q = self.net(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)))
-        if self.mask_actions:  # legality from the true own observation, never a stale one
-            q = masked(q, torch.from_numpy(legal_actions(obs, env.layout)))
+        if self._space is None:
+            self.reset(env)
+        # legality from the true own observation, never a stale one
+        legal = self._space.legal(obs)
+        if legal is not None:
+            q = masked(q, torch.from_numpy(legal))
         actions = q.argmax(dim=-1).numpy().astype(np.int64)
         if self.epsilon > 0.0:
             explore = self._rng.random(actions.shape) < self.epsilon
-            actions = np.where(explore, self._rng.integers(0, q.shape[-1], actions.shape), actions)
-        return actions
+            if legal is not None:  # uniform over the legal actions
+                noise = np.where(legal, self._rng.random(legal.shape), -1.0)
+                random_actions = noise.argmax(-1)
+            else:
+                random_actions = self._rng.integers(0, q.shape[-1], actions.shape)
+            actions = np.where(explore, random_actions, actions)
+        return self._space.to_moves(actions, env)

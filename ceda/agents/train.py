@@ -30,6 +30,7 @@ import numpy as np
 import torch
 import yaml
 
+from ceda.agents.actions import make_action_space, num_outputs
 from ceda.agents.checkpoint import (
     CheckpointError,
     check_signature,
@@ -39,7 +40,7 @@ from ceda.agents.checkpoint import (
 )
 from ceda.agents.config import TrainConfig
 from ceda.agents.dqn import update
-from ceda.agents.masking import legal_actions, masked, neighbour_slots
+from ceda.agents.masking import masked
 from ceda.agents.network import QNetwork
 from ceda.agents.policy import CedaPolicy
 from ceda.agents.replay import JointReplayBuffer, NStepFolder
@@ -49,7 +50,6 @@ from ceda.env.core import VecDroneDeliveryEnv
 from ceda.env.metrics import METRIC_KEYS
 from ceda.env.observation import ObservationLayout, joint_observations
 from ceda.env.reward import REWARD_TERMS
-from ceda.env.types import NUM_ACTIONS
 from ceda.experiments.evaluate import run_episodes
 from ceda.experiments.stats import summarize
 
@@ -96,7 +96,15 @@ def training_progress(cfg: TrainConfig, c: Counters) -> float:
 
 
 def build_network(cfg: TrainConfig) -> QNetwork:
-    return QNetwork(cfg.env.num_drones * cfg.env.obs_dim, cfg.hidden, NUM_ACTIONS, cfg.dueling)
+    return QNetwork(cfg.env.num_drones * cfg.env.obs_dim, cfg.hidden, outputs(cfg), cfg.dueling)
+
+
+def outputs(cfg: TrainConfig) -> int:
+    return num_outputs(cfg.action_space, cfg.env.num_patients)
+
+
+def run_signature(cfg: TrainConfig) -> dict[str, Any]:
+    return signature(cfg.env, cfg.hidden, cfg.dueling, outputs(cfg))
 
 
 def episode_columns(n: int) -> list[str]:
@@ -193,7 +201,9 @@ class RunLog:
 
 
 def evaluate_greedy(net: QNetwork, cfg: TrainConfig) -> dict[str, dict[str, float]]:
-    policy = CedaPolicy(copy.deepcopy(net))
+    policy = CedaPolicy(
+        copy.deepcopy(net), mask_actions=cfg.mask_actions, action_space=cfg.action_space
+    )
     records = run_episodes(
         policy, cfg.env, cfg.eval_episodes, seed=cfg.eval_seed, num_envs=min(8, cfg.eval_episodes)
     )
@@ -210,7 +220,7 @@ def _payload(
 ) -> dict[str, Any]:
     return {
         "config": json.dumps(cfg.to_dict()),
-        "signature": signature(cfg.env, cfg.hidden, cfg.dueling),
+        "signature": run_signature(cfg),
         "model": online.state_dict(),
         "target": target.state_dict(),
         "optimizer": optimizer.state_dict(),
@@ -247,7 +257,7 @@ def train(
     c = Counters()
     if resume:
         ckpt = load_checkpoint(out / "checkpoint.pt")
-        check_signature(ckpt, signature(cfg.env, cfg.hidden, cfg.dueling), out / "checkpoint.pt")
+        check_signature(ckpt, run_signature(cfg), out / "checkpoint.pt")
         online.load_state_dict(ckpt["model"])
         target.load_state_dict(ckpt["target"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -263,7 +273,7 @@ def train(
         write_text_atomic(out / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False))
     log = RunLog(out, n, c.episodes_done if resume else None)
     result = TrainResult(out, c)
-    slots = torch.from_numpy(neighbour_slots(env_layout(cfg))) if cfg.mask_actions else None
+    space = make_action_space(cfg.action_space, env_layout(cfg), cfg.mask_actions)
     folder = NStepFolder(cfg.n_step, cfg.gamma, b, n, cfg.env.obs_dim)
 
     def evaluate_now() -> None:
@@ -281,6 +291,8 @@ def train(
     episode_of = np.arange(c.next_episode, c.next_episode + b)
     c.next_episode += b
     obs = env.reset_worlds(list(range(b)), [train_seed(cfg, int(e)) for e in episode_of])
+    space.reset(env)
+    hold = ExplorationHold(b, n, cfg.explore_hold)
     ep_reward = np.zeros((b, n), np.float64)
     ep_terms = {t: np.zeros(b, np.float64) for t in REWARD_TERMS}
     losses: deque[float] = deque(maxlen=1000)
@@ -304,21 +316,23 @@ def train(
             eps = epsilon_at(frac, cfg.eps_start, cfg.eps_end, cfg.eps_fraction)
             with torch.no_grad():
                 q = online(torch.from_numpy(joint_observations(obs)))
-            if cfg.mask_actions:
-                legal = legal_actions(obs, env.layout)
+            legal = space.legal(obs)
+            if legal is not None:
                 q = masked(q, torch.from_numpy(legal))
             actions = q.argmax(-1).numpy().astype(np.int64)
             explore = rng.random((b, n)) < eps
-            if cfg.mask_actions:  # uniform over the legal actions
-                noise = np.where(legal, rng.random((b, n, NUM_ACTIONS)), -1.0)
+            if legal is not None:  # uniform over the legal actions
+                noise = np.where(legal, rng.random((b, n, space.n)), -1.0)
                 random_actions = noise.argmax(-1)
             else:
-                random_actions = rng.integers(0, NUM_ACTIONS, (b, n))
+                random_actions = rng.integers(0, space.n, (b, n))
+            if cfg.explore_hold > 1.0:  # keep a held exploratory choice while it is legal
+                random_actions, explore = hold.choose(random_actions, explore, legal, rng)
             actions = np.where(explore, random_actions, actions)
 
             # ---- step the worlds and store the joint transitions
             active = ~env.state.landed if cfg.mask_landed else np.ones((b, n), bool)
-            res = env.step(actions)
+            res = env.step(space.to_moves(actions, env))
             terminated, ended = res.terminated, res.terminated | res.truncated
             done = terminated[:, None] | (env.state.landed & cfg.mask_landed)  # no bootstrap
             ready = folder.push(obs, actions, res.reward, res.obs, done, active, terminated, ended)
@@ -344,7 +358,7 @@ def train(
                         double=cfg.double_dqn,
                         loss_kind=cfg.loss,
                         grad_clip=cfg.grad_clip,
-                        legal_slots=slots,
+                        legal_fn=space.legal_torch,
                     )
                     losses.append(stats["loss"])
                     qs.append(stats["q_mean"])
@@ -407,6 +421,8 @@ def train(
                 obs = env.reset_worlds(
                     finished.tolist(), [train_seed(cfg, int(e)) for e in episode_of[finished]]
                 )
+                space.reset(env, finished)
+                hold.left[finished] = 0
         if c.episodes_done < cfg.episodes and c.episodes_done != stop_at:  # step budget
             if c.env_steps >= budget:
                 evaluate_now()
@@ -419,6 +435,35 @@ def train(
         log.close()
     c.wall_s = wall0 + (time.perf_counter() - t0)
     return result
+
+
+class ExplorationHold:
+    """Temporally extended ε-greedy: an exploratory choice lasts a geometric number of
+    steps (mean ``mean``) unless it turns illegal; greedy steps in between are not taken
+    while a hold runs. Holds end with their episode (so a checkpoint, written at an
+    episode's end, never has to store one for a single world)."""
+
+    def __init__(self, num_envs: int, num_drones: int, mean: float) -> None:
+        self.p = 1.0 / mean
+        self.left = np.zeros((num_envs, num_drones), np.int64)
+        self.choice = np.zeros((num_envs, num_drones), np.int64)
+
+    def choose(
+        self,
+        random_actions: np.ndarray,
+        explore: np.ndarray,
+        legal: np.ndarray | None,
+        rng: np.random.Generator,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        held = self.left > 0
+        if legal is not None:
+            held &= np.take_along_axis(legal, self.choice[..., None], axis=-1)[..., 0]
+        start = explore & ~held
+        self.choice = np.where(start, random_actions, self.choice)
+        self.left = np.where(start, rng.geometric(self.p, self.left.shape), self.left * held)
+        explore = held | start
+        self.left = np.maximum(self.left - explore, 0)
+        return self.choice.copy(), explore
 
 
 def _episode_row(

@@ -72,7 +72,7 @@ class Learned:
     """The learned policy of this reproduction and what it supports."""
 
     spec: str  # checkpoint path (absolute) or registered name
-    source: str  # "--policy", "--run" or "registered"
+    source: str  # "--policy", "--run" or "shipped"
     digest: str | None
     modes: tuple[str, ...]  # execution modes it accepts
     ablation: bool  # whether feature groups can be zeroed
@@ -216,12 +216,15 @@ def resolve_learned(opts: Options, notes: list[str]) -> Learned | None:
     """``--policy``; else ``RUN/best.pt`` of ``--run``; else a registered ``ceda``
     policy; else none (the experiments that need one are skipped with a note)."""
     from ceda.policies.base import available
-    from ceda.policies.resolve import resolve_policy
+    from ceda.policies.resolve import SHIPPED, resolve_policy, shipped_checkpoint
 
     cfg = scenario_config(REFERENCE_SCENARIO, opts.overrides)
     if opts.policy is not None:
         path = Path(opts.policy)
-        if path.is_file():
+        if opts.policy in SHIPPED:
+            path = shipped_checkpoint(opts.policy)
+            spec, source, digest = str(path), "--policy", file_digest(path)
+        elif path.is_file():
             spec, source, digest = str(path.resolve()), "--policy", file_digest(path)
         elif opts.policy in available():
             spec, source, digest = opts.policy, "--policy", None
@@ -236,7 +239,8 @@ def resolve_learned(opts: Options, notes: list[str]) -> Learned | None:
         resolve_policy(spec, cfg)
     else:
         try:
-            resolve_policy("ceda", cfg)
+            path = shipped_checkpoint("ceda")
+            resolve_policy(str(path), cfg)
         except CedaError:
             notes.append(
                 "No learned policy: pass --policy CHECKPOINT (or --run RUN_DIR with a best.pt) "
@@ -245,7 +249,7 @@ def resolve_learned(opts: Options, notes: list[str]) -> Learned | None:
                 "trajectory figure and the pairwise tests."
             )
             return None
-        spec, source, digest = "ceda", "registered", None
+        spec, source, digest = str(path), "shipped", file_digest(path)
     modes, ablation = ["centralized"], True
     try:
         resolve_policy(spec, cfg, "decentralized")

@@ -1,5 +1,5 @@
-"""Turn what a user types after ``--policy`` into a policy: a registered name or a
-checkpoint path (``runs/NAME/best.pt``) of the CEDA agent."""
+"""Turn what a user types after ``--policy`` into a policy: a registered name, the
+shipped CEDA policy (``ceda``), or a checkpoint path (``runs/NAME/best.pt``)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,25 @@ from ceda.errors import CedaError
 from ceda.policies.base import Policy, make_policy
 
 
+# trained policies that ship with the package (docs/model-card.md)
+SHIPPED = {"ceda": Path(__file__).with_name("shipped") / "ceda.pt"}
+
+
+def shipped_checkpoint(name: str) -> Path:
+    """The checkpoint file of a shipped policy (``ceda``)."""
+    if name not in SHIPPED:
+        raise CedaError(f"{name!r} is not a shipped policy: choose one of {', '.join(SHIPPED)}")
+    path = SHIPPED[name]
+    if not path.is_file():
+        raise CedaError(
+            f"the shipped policy {name!r} is missing its checkpoint {str(path)!r} "
+            "(reinstall the package)"
+        )
+    return path
+
+
 def is_checkpoint(spec: str) -> bool:
-    return spec.endswith(".pt") or Path(spec).is_file()
+    return spec in SHIPPED or spec.endswith(".pt") or Path(spec).is_file()
 
 
 def resolve_policy(
@@ -40,4 +57,8 @@ def resolve_policy(
             raise CedaError(
                 f"ablation group {g!r} is unknown: choose from {', '.join(ABLATION_GROUPS)}"
             )
-    return CedaPolicy.from_checkpoint(spec, env_config, execution=execution, ablate=ablate)  # type: ignore[arg-type]
+    path = shipped_checkpoint(spec) if spec in SHIPPED else Path(spec)
+    policy = CedaPolicy.from_checkpoint(path, env_config, execution=execution, ablate=ablate)  # type: ignore[arg-type]
+    if spec in SHIPPED:
+        policy.name = spec if execution == "centralized" else f"{spec}[{execution}]"
+    return policy

@@ -1,0 +1,141 @@
+"""What the Q-network's outputs mean: the paper's primitive moves, or target choices.
+
+``primitive`` (SPEC §6, the paper): five outputs, ``UP DOWN LEFT RIGHT LAND``, sent to the
+world as they are; with ``mask_actions`` the moves the own obstacle view shows blocked and
+``LAND`` away from the own zone are illegal (:mod:`ceda.agents.masking`).
+
+``targets`` (beyond the paper, ``TrainConfig.action_space = "targets"``): ``M + 2``
+outputs per drone, re-chosen every step. Output ``k < M`` flies towards patient slot ``k``
+(legal while that slot's patient is active, i.e. its observed timer is above 0); ``M``
+goes to the own landing zone and waits there without landing; ``M + 1`` goes home and
+lands on arrival. A slot whose patient is not active is flown as ``M`` (wait). The world still receives primitive moves: each choice becomes the
+first move of the hazard-aware shortest path the smart baselines fly
+(:func:`ceda.policies.schedulers.drive`, which also makes drones give way to each
+other). So the network learns what the paper's agent has to learn and the baselines are
+told (which patient to serve, when to wait, when to land), and not grid path finding
+around 200 obstacle cells from a 5 × 5 window, which measured as its bottleneck
+(docs/model-card.md, "Why target choices").
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Literal, Protocol
+
+import numpy as np
+import torch
+
+from ceda.agents.masking import legal_actions, legal_actions_torch, neighbour_slots
+from ceda.env.observation import ObservationLayout
+from ceda.env.types import NUM_ACTIONS, PatientStatus
+from ceda.errors import CedaError
+from ceda.policies.schedulers import FieldCache, drive
+
+if TYPE_CHECKING:
+    from ceda.env.core import VecDroneDeliveryEnv
+
+ActionSpaceName = Literal["primitive", "targets"]
+ACTION_SPACES = ("primitive", "targets")
+
+
+class ActionSpace(Protocol):
+    n: int  # network outputs per drone
+
+    def legal(self, obs: np.ndarray) -> np.ndarray | None:
+        """``bool[..., n]`` legal choices from observations ``[..., D]``, or None (all)."""
+
+    def legal_torch(self, obs: torch.Tensor) -> torch.Tensor | None: ...
+
+    def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None: ...
+
+    def to_moves(self, choice: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
+        """Choices ``int64[B, N]`` -> the world's actions ``int64[B, N]``."""
+
+
+class PrimitiveActions:
+    """The paper's five actions, optionally masked by the own observation."""
+
+    def __init__(self, layout: ObservationLayout, mask: bool = False) -> None:
+        self.n = NUM_ACTIONS
+        self.layout, self.mask = layout, mask
+        self._slots = torch.from_numpy(neighbour_slots(layout))
+
+    def legal(self, obs: np.ndarray) -> np.ndarray | None:
+        return legal_actions(obs, self.layout) if self.mask else None
+
+    def legal_torch(self, obs: torch.Tensor) -> torch.Tensor | None:
+        return legal_actions_torch(obs, self._slots) if self.mask else None
+
+    def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
+        pass
+
+    def to_moves(self, choice: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
+        return choice
+
+
+class TargetActions:
+    """Patient slots, wait at home, land at home (see the module docstring)."""
+
+    def __init__(self, layout: ObservationLayout) -> None:
+        self.layout = layout
+        self.m = layout.num_patients
+        self.n = self.m + 2
+        self.wait, self.land = self.m, self.m + 1
+        self._timers = np.asarray(layout.groups["timers"])
+        self._timers_t = torch.from_numpy(self._timers.copy())
+        self._fields = FieldCache()
+
+    def legal(self, obs: np.ndarray) -> np.ndarray:
+        legal = np.ones((*obs.shape[:-1], self.n), dtype=bool)
+        legal[..., : self.m] = obs[..., self._timers] > 0.0
+        return legal
+
+    def legal_torch(self, obs: torch.Tensor) -> torch.Tensor:
+        patients = obs[..., self._timers_t] > 0.0
+        home = torch.ones((*obs.shape[:-1], 2), dtype=torch.bool)
+        return torch.cat([patients, home], dim=-1)
+
+    def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
+        self._fields.forget(worlds)  # a reset world may have a new map
+
+    def to_moves(self, choice: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
+        s, w = env.state, env.cfg.width
+        choice = np.asarray(choice, dtype=np.int64)
+        if (
+            choice.shape != s.landed.shape
+            or choice.min(initial=0) < 0
+            or choice.max(initial=0) >= self.n
+        ):
+            raise CedaError(
+                f"target choices must be int64{list(s.landed.shape)} in [0, {self.n - 1}], "
+                f"got shape {list(choice.shape)} and range "
+                f"[{choice.min(initial=0)}, {choice.max(initial=0)}]"
+            )
+        zone_cells = env.zones[:, 1] * w + env.zones[:, 0]
+        actions = np.empty_like(choice)
+        slot = np.minimum(choice, self.m - 1)
+        for e in range(choice.shape[0]):
+            steps_f, _ = self._fields.get(env, e)
+            here = s.pos[e, :, 1] * w + s.pos[e, :, 0]
+            cells = s.roster.cell[e, slot[e]]
+            # a slot whose patient is not active (never legal, but a caller may send it)
+            # is flown as "wait": no drone parks on a served patient's cell
+            to_patient = (choice[e] < self.m) & (s.status[e, slot[e]] == PatientStatus.ACTIVE)
+            target = np.where(to_patient, cells[:, 1] * w + cells[:, 0], zone_cells)
+            hover = ~to_patient & (choice[e] != self.land)
+            actions[e] = drive(env, e, steps_f, here, target, hover, ~s.landed[e])
+        return actions
+
+
+def make_action_space(
+    name: str, layout: ObservationLayout, mask_actions: bool = False
+) -> PrimitiveActions | TargetActions:
+    if name == "primitive":
+        return PrimitiveActions(layout, mask_actions)
+    if name == "targets":
+        return TargetActions(layout)
+    raise CedaError(f"action_space {name!r} is unknown: choose one of {', '.join(ACTION_SPACES)}")
+
+
+def num_outputs(name: str, num_patients: int) -> int:
+    """Network outputs per drone for an action space."""
+    return num_patients + 2 if name == "targets" else NUM_ACTIONS

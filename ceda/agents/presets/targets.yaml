@@ -1,0 +1,37 @@
+# The improved preset with target choices instead of primitive moves (beyond the paper,
+# ceda/agents/actions.py): the network picks a patient slot, "wait at home" or "land"
+# for each drone every step, and the baselines' hazard-aware path follower flies it.
+# This is the preset of the shipped policy (docs/model-card.md).
+preset: targets
+scenario: baseline
+episodes: 800
+num_envs: 8                # collect from 8 worlds at once through the batched core
+updates_per_step: 0.5      # one update per 2 world-steps (the update is the bottleneck)
+learning_starts: 2000
+hidden: [256, 256, 128]
+dueling: false             # measured: worse on the small world (0.24 with vs 0.35 without)
+buffer_size: 200000
+batch_size: 256
+gamma: 0.99
+lr: 3.0e-4
+lr_schedule: constant      # measured: cosine made no difference
+lr_final: 0.1
+loss: huber
+double_dqn: true
+n_step: 1                  # measured: 3-step returns hurt (0.24 vs 0.46)
+mask_landed: true
+action_space: targets          # measured: unmasking made no difference; keep the paper's
+grad_clip: 1.0
+target_update_episodes: 10
+eps_start: 1.0
+eps_end: 0.05
+eps_fraction: 0.3
+explore_hold: 25           # an exploratory target is held ~25 steps (one random target
+                           # per step only dithers around the start cell)
+env:
+  reward:
+    # training reward only (evaluation metrics do not depend on it): an early
+    # termination charges each patient left unserved like a death, closing the paper
+    # reward's loophole where landing at once (R_land, then no more death penalties)
+    # beats trying
+    abandon: 100.0

@@ -1,0 +1,168 @@
+"""Target choices (``action_space = "targets"``): legality, flying them, training on them."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from ceda.agents import CedaPolicy, CheckpointError, TrainConfig
+from ceda.agents.actions import TargetActions, make_action_space, num_outputs
+from ceda.agents.checkpoint import check_signature, load_checkpoint
+from ceda.agents.replay import JointReplayBuffer
+from ceda.agents.train import ExplorationHold, run_signature, train
+from ceda.env import VecDroneDeliveryEnv
+from ceda.env.observation import ObservationLayout
+from ceda.env.types import Action, PatientStatus
+from ceda.errors import CedaError, ConfigError
+from tests.conftest import clear_patients, place_patient, quiet_config
+
+
+def quiet_env(**over) -> VecDroneDeliveryEnv:
+    env = VecDroneDeliveryEnv(1, quiet_config(**over), seed=0, autoreset=False)
+    clear_patients(env)
+    return env
+
+
+def test_a_patient_slot_is_legal_exactly_while_its_patient_is_active():
+    env = VecDroneDeliveryEnv(4, quiet_config(num_patients=4, n_init=2, spawn_interval=5), seed=3)
+    space = TargetActions(env.layout)
+    assert space.n == num_outputs("targets", 4) == 6
+    obs = env.observations
+    for _ in range(30):
+        legal = space.legal(obs)
+        active = env.state.status == PatientStatus.ACTIVE  # [B, M]
+        np.testing.assert_array_equal(legal[..., :4], np.repeat(active[:, None], 2, axis=1))
+        assert legal[..., 4:].all()  # wait and land are always legal
+        torch.testing.assert_close(
+            space.legal_torch(torch.from_numpy(obs)), torch.from_numpy(legal)
+        )
+        obs = env.step(space.to_moves(np.full((4, 2), 5), env)).obs
+
+
+def test_choosing_a_patient_flies_the_shortest_way_and_delivers():
+    env = quiet_env()
+    place_patient(env, 0, 6, 3)
+    space = TargetActions(env.layout)
+    space.reset(env)
+    choice = np.array([[0, space.wait]])
+    for step in range(1, 20):  # noqa: B007 - read after the loop
+        env.step(space.to_moves(choice, env))
+        if env.state.status[0, 0] == PatientStatus.DELIVERED:
+            break
+    assert step == 6 + 3  # Manhattan distance from (0, 0): no obstacles, no hazards
+    assert env.state.drone_collisions[0] == 0
+
+
+def test_wait_hovers_by_the_zone_and_land_lands_there():
+    env = quiet_env()
+    space = TargetActions(env.layout)
+    space.reset(env)
+    zones = env.zones
+    for _ in range(12):
+        env.step(space.to_moves(np.array([[space.wait, space.wait]]), env))
+        far = np.abs(env.state.pos[0] - zones).sum(axis=1)
+        assert (far <= 1).all() and not env.state.landed.any()
+    for _ in range(3):
+        res = env.step(space.to_moves(np.array([[space.land, space.land]]), env))
+        if res.terminated[0]:
+            break
+    assert env.state.landed[0].all()
+    assert (env.state.pos[0] == zones).all() and env.state.invalid_landings[0] == 0
+
+
+def test_two_drones_sent_to_one_patient_never_collide():
+    env = quiet_env(landing_zones=((0, 5), (9, 5)))
+    place_patient(env, 0, 5, 5)
+    space = TargetActions(env.layout)
+    space.reset(env)
+    for _ in range(12):  # slot 0 stays chosen after the delivery: flown as "wait"
+        env.step(space.to_moves(np.array([[0, 0]]), env))
+    assert env.state.status[0, 0] == PatientStatus.DELIVERED
+    assert env.state.drone_collisions[0] == 0 and env.state.invalid_landings[0] == 0
+    far = np.abs(env.state.pos[0] - env.zones).sum(axis=1)
+    assert (far <= 1).all()  # both went back to wait by their zones
+
+
+def test_bad_target_choices_are_refused_by_name():
+    env = quiet_env()
+    space = TargetActions(env.layout)
+    with pytest.raises(CedaError, match=r"in \[0, 3\].*range \[0, 7\]"):
+        space.to_moves(np.array([[0, 7]]), env)
+    with pytest.raises(CedaError, match="action_space 'moves' is unknown"):
+        make_action_space("moves", env.layout)
+
+
+def test_config_refuses_unknown_action_spaces_and_mask_with_targets():
+    with pytest.raises(ConfigError, match="action_space = 'moves' is unknown"):
+        TrainConfig(action_space="moves")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="mask_actions = true applies to action_space"):
+        TrainConfig(action_space="targets", mask_actions=True)
+    with pytest.raises(ConfigError, match=r"explore_hold = 0.5 is out of range"):
+        TrainConfig(explore_hold=0.5)
+
+
+def test_an_exploration_hold_repeats_its_choice_until_it_turns_illegal():
+    rng = np.random.default_rng(0)
+    hold = ExplorationHold(1, 2, mean=1000.0)
+    legal = np.ones((1, 2, 4), dtype=bool)
+    first, explore = hold.choose(np.array([[1, 2]]), np.array([[True, False]]), legal, rng)
+    assert explore.tolist() == [[True, False]] and first[0, 0] == 1
+    for _ in range(5):  # held whatever the new draws say, even on greedy steps
+        again, explore = hold.choose(np.array([[3, 3]]), np.array([[False, False]]), legal, rng)
+        assert again[0, 0] == 1 and explore.tolist() == [[True, False]]
+    legal[0, 0, 1] = False  # the held target is gone: the hold ends
+    _, explore = hold.choose(np.array([[3, 3]]), np.array([[False, False]]), legal, rng)
+    assert explore.tolist() == [[False, False]]
+
+
+def tiny_targets(**over) -> TrainConfig:
+    env = quiet_config(num_patients=2, n_init=2, horizon=30, num_obstacles=4).to_dict()
+    base = dict(
+        action_space="targets",
+        explore_hold=5.0,
+        episodes=4,
+        batch_size=8,
+        learning_starts=8,
+        buffer_size=500,
+        hidden=[16],
+        eval_every=0,
+        eval_episodes=2,
+        checkpoint_every=2,
+        env=env,
+    )
+    base.update(over)
+    return TrainConfig.from_dict(base)
+
+
+def test_training_on_target_choices_stores_only_legal_choices_and_reloads(tmp_path):
+    cfg = tiny_targets()
+    res = train(cfg, tmp_path / "run", show_progress=False)
+    assert res.counters.updates > 0
+    buf = JointReplayBuffer(cfg.buffer_size, 2, cfg.env.obs_dim)
+    buf.load(tmp_path / "run" / "replay.npz")
+    k = len(buf)
+    space = TargetActions(ObservationLayout.from_config(cfg.env))
+    legal = space.legal(buf.obs[:k])
+    chosen = np.take_along_axis(legal, buf.action[:k, :, None], axis=2)[..., 0]
+    assert chosen[buf.active[:k]].all()
+    assert buf.action[:k].max() < space.n
+    rows = list(csv.DictReader((tmp_path / "run" / "episodes.csv").open()))
+    assert all(float(r["obstacle_collisions"]) == 0 for r in rows)
+    # the checkpoint knows its action space: the policy flies target choices again
+    pol = CedaPolicy.from_checkpoint(tmp_path / "run" / "best.pt", cfg.env)
+    assert pol.action_space == "targets"
+    env = VecDroneDeliveryEnv(2, cfg.env, seed=0, autoreset=False)
+    pol.reset(env)
+    actions = pol.act(env.observations, env)
+    assert actions.shape == (2, 2) and actions.max() <= int(Action.LAND)
+    # a primitive-action world cannot take it: the outputs differ
+    primitive = cfg.replace(action_space="primitive")
+    with pytest.raises(CheckpointError, match="num_actions: checkpoint has 4, config needs 5"):
+        check_signature(
+            load_checkpoint(tmp_path / "run" / "best.pt"),
+            run_signature(primitive),
+            tmp_path / "run" / "best.pt",
+        )
