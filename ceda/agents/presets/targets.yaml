@@ -19,8 +19,10 @@ lr_final: 0.1
 loss: huber
 double_dqn: true
 n_step: 1                  # measured: 3-step returns hurt (0.24 vs 0.46)
-mask_landed: true
-action_space: targets          # measured: unmasking made no difference; keep the paper's
+action_space: targets
+# a landed drone keeps learning the shared penalties of the rest of the episode:
+# with the paper's masking, landing at once (+R_land, then nothing) is a trap
+mask_landed: false
 grad_clip: 1.0
 target_update_episodes: 10
 eps_start: 1.0
