@@ -35,11 +35,23 @@ def test_a_patient_slot_is_legal_exactly_while_its_patient_is_active():
         legal = space.legal(obs)
         active = env.state.status == PatientStatus.ACTIVE  # [B, M]
         np.testing.assert_array_equal(legal[..., :4], np.repeat(active[:, None], 2, axis=1))
-        assert legal[..., 4:].all()  # wait and land are always legal
+        assert legal[..., 4].all()  # wait is always legal
+        # land: only with no patient waiting (the batteries are full here)
+        np.testing.assert_array_equal(legal[..., 5], ~legal[..., :4].any(-1))
         torch.testing.assert_close(
             space.legal_torch(torch.from_numpy(obs)), torch.from_numpy(legal)
         )
         obs = env.step(space.to_moves(np.full((4, 2), 5), env)).obs
+
+
+def test_land_turns_legal_when_the_battery_runs_low_with_patients_waiting():
+    env = quiet_env()
+    place_patient(env, 0, 6, 3)
+    env.state.battery[0] = (50.0, 10.0)  # b_low is 20
+    env.step(np.array([[int(Action.UP), int(Action.UP)]]))
+    legal = TargetActions(env.layout, low_battery=0.2).legal(env.observations)
+    assert legal[0, :, 0].all()  # the patient is active
+    assert legal[0, :, 3].tolist() == [False, True]  # only the low drone may land
 
 
 def test_choosing_a_patient_flies_the_shortest_way_and_delivers():
@@ -92,7 +104,7 @@ def test_bad_target_choices_are_refused_by_name():
     with pytest.raises(CedaError, match=r"in \[0, 3\].*range \[0, 7\]"):
         space.to_moves(np.array([[0, 7]]), env)
     with pytest.raises(CedaError, match="action_space 'moves' is unknown"):
-        make_action_space("moves", env.layout)
+        make_action_space("moves", env.cfg)
 
 
 def test_config_refuses_unknown_action_spaces_and_mask_with_targets():

@@ -8,7 +8,10 @@ world as they are; with ``mask_actions`` the moves the own obstacle view shows b
 outputs per drone, re-chosen every step. Output ``k < M`` flies towards patient slot ``k``
 (legal while that slot's patient is active, i.e. its observed timer is above 0); ``M``
 goes to the own landing zone and waits there without landing; ``M + 1`` goes home and
-lands on arrival. A slot whose patient is not active is flown as ``M`` (wait). The world still receives primitive moves: each choice becomes the
+lands on arrival, legal only while no patient is active in the observation or the own
+battery is below ``b_low`` (the rule every smart baseline follows: never abandon a
+waiting patient unless the battery forces it). A slot whose patient is not active is
+flown as ``M`` (wait). The world still receives primitive moves: each choice becomes the
 first move of the hazard-aware shortest path the smart baselines fly
 (:func:`ceda.policies.schedulers.drive`, which also makes drones give way to each
 other). So the network learns what the paper's agent has to learn and the baselines are
@@ -25,6 +28,7 @@ import numpy as np
 import torch
 
 from ceda.agents.masking import legal_actions, legal_actions_torch, neighbour_slots
+from ceda.config import EnvConfig
 from ceda.env.observation import ObservationLayout
 from ceda.env.types import NUM_ACTIONS, PatientStatus
 from ceda.errors import CedaError
@@ -75,8 +79,11 @@ class PrimitiveActions:
 class TargetActions:
     """Patient slots, wait at home, land at home (see the module docstring)."""
 
-    def __init__(self, layout: ObservationLayout) -> None:
+    def __init__(self, layout: ObservationLayout, low_battery: float = 0.2) -> None:
+        """``low_battery``: ``b_low`` as a fraction of the capacity (the observed scale)."""
         self.layout = layout
+        self.low_battery = low_battery
+        self._battery = int(layout.groups["battery"][0])
         self.m = layout.num_patients
         self.n = self.m + 2
         self.wait, self.land = self.m, self.m + 1
@@ -87,12 +94,18 @@ class TargetActions:
     def legal(self, obs: np.ndarray) -> np.ndarray:
         legal = np.ones((*obs.shape[:-1], self.n), dtype=bool)
         legal[..., : self.m] = obs[..., self._timers] > 0.0
+        legal[..., self.land] = ~legal[..., : self.m].any(-1) | (
+            obs[..., self._battery] < self.low_battery
+        )
         return legal
 
     def legal_torch(self, obs: torch.Tensor) -> torch.Tensor:
         patients = obs[..., self._timers_t] > 0.0
-        home = torch.ones((*obs.shape[:-1], 2), dtype=torch.bool)
-        return torch.cat([patients, home], dim=-1)
+        wait = torch.ones((*obs.shape[:-1], 1), dtype=torch.bool)
+        land = ~patients.any(-1, keepdim=True) | (
+            obs[..., self._battery : self._battery + 1] < self.low_battery
+        )
+        return torch.cat([patients, wait, land], dim=-1)
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         self._fields.forget(worlds)  # a reset world may have a new map
@@ -127,12 +140,13 @@ class TargetActions:
 
 
 def make_action_space(
-    name: str, layout: ObservationLayout, mask_actions: bool = False
+    name: str, env: EnvConfig, mask_actions: bool = False
 ) -> PrimitiveActions | TargetActions:
+    layout = ObservationLayout.from_config(env)
     if name == "primitive":
         return PrimitiveActions(layout, mask_actions)
     if name == "targets":
-        return TargetActions(layout)
+        return TargetActions(layout, env.low_battery / env.battery_capacity)
     raise CedaError(f"action_space {name!r} is unknown: choose one of {', '.join(ACTION_SPACES)}")
 
 

@@ -103,7 +103,7 @@ class CedaPolicy:
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         if self._space is None:
-            self._space = make_action_space(self.action_space, env.layout, self.mask_actions)
+            self._space = make_action_space(self.action_space, env.cfg, self.mask_actions)
         self._space.reset(env, worlds)
         if self.ablate:
             self._mask = ObservationLayout.from_config(env.cfg).mask(*self.ablate)

@@ -273,7 +273,7 @@ def train(
         write_text_atomic(out / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False))
     log = RunLog(out, n, c.episodes_done if resume else None)
     result = TrainResult(out, c)
-    space = make_action_space(cfg.action_space, env_layout(cfg), cfg.mask_actions)
+    space = make_action_space(cfg.action_space, cfg.env, cfg.mask_actions)
     folder = NStepFolder(cfg.n_step, cfg.gamma, b, n, cfg.env.obs_dim)
 
     def evaluate_now() -> None:

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import typer
 
 from ceda.config import EnvConfig, apply_overrides, write_text_atomic
@@ -75,27 +77,35 @@ def config_cmd(
 
 @app.command("demo")
 def demo_cmd(
-    episodes: Annotated[int, typer.Option(min=1, help="Episodes per policy.")] = 20,
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes per policy.")] = 50,
     seed: Annotated[
         int, typer.Option(min=0, help="Seed of episode 0 (episode i uses seed+i).")
     ] = 0,
     scenario: ScenarioOpt = "baseline",
     set_: SetOpt = None,
+    out: Annotated[
+        Path, typer.Option(help="Folder for the table (JSON) and the trajectory figure.")
+    ] = Path("demo"),
 ) -> None:
-    """Run the heuristic policies on seeded episodes and print their metrics table."""
+    """The shipped CEDA policy against Naive NNPW, Smart EDF and Smart NNPW: a metrics
+    table on seeded episodes, and the trajectories of CEDA's most typical episode."""
     from ceda.cli.tables import comparison_table, print_table
     from ceda.experiments.evaluate import run_episodes
+    from ceda.experiments.figures import trajectory
     from ceda.experiments.stats import summarize
-    from ceda.policies import make_policy
+    from ceda.policies.resolve import resolve_policy
+    from ceda.replay.trace import record_episode
 
     try:
         cfg = build_env_config(scenario, set_)
+        names = ["ceda", "naive_nnpw", "smart_edf", "smart_nnpw"]
+        policies = {name: resolve_policy(name, cfg) for name in names}
     except CedaError as exc:
         _fail(exc)
-    summaries = {}
-    for name in ("random", "naive_nnpw", "smart_edf", "smart_nnpw"):
-        records = run_episodes(make_policy(name), cfg, episodes, seed=seed)
-        summaries[name] = summarize(records)
+    summaries, records = {}, {}
+    for name, pol in policies.items():
+        records[name] = run_episodes(pol, cfg, episodes, seed=seed)
+        summaries[name] = summarize(records[name])
     print_table(
         comparison_table(
             summaries,
@@ -103,6 +113,20 @@ def demo_cmd(
             "(mean ± 95% CI)",
         )
     )
+    # the most typical CEDA episode: η nearest the median (the earliest on a tie)
+    etas = np.array([r["eta"] for r in records["ceda"]], dtype=float)
+    k = int(np.argmin(np.abs(etas - np.median(etas))))
+    trace = record_episode("ceda", cfg, seed + k, scenario=scenario)
+    out.mkdir(parents=True, exist_ok=True)
+    rec = records["ceda"][k]
+    caption = (
+        f"CEDA on {scenario}, episode seed {seed + k} (median η of {episodes}): "
+        f"η {rec['eta']:.2f}, delivered {rec['delivered']}/{rec['spawned']}"
+    )
+    figures = trajectory(trace.to_dict(), out / "trajectory", caption, label="CEDA")
+    table = {"scenario": scenario, "episodes": episodes, "seed": seed, "summaries": summaries}
+    write_text_atomic(out / "demo.json", json.dumps(_clean(table), indent=2) + "\n")
+    typer.echo(f"wrote {out / 'demo.json'} and {', '.join(str(f) for f in figures)}")
 
 
 def _clean(value: object) -> object:
