@@ -178,3 +178,29 @@ def test_training_on_target_choices_stores_only_legal_choices_and_reloads(tmp_pa
             run_signature(primitive),
             tmp_path / "run" / "best.pt",
         )
+
+
+def test_random_target_choices_never_collide_even_where_moves_fail():
+    # a crowded small world with wind and low-signal zones: moves fail at random, drones
+    # meet often, and random legal targets send them across each other's paths
+    cfg = quiet_config(
+        width=8, height=8, num_obstacles=6, num_drones=3, landing_zones=((0, 0), (7, 7), (0, 7)),
+        num_patients=3, n_init=3, spawn_interval=20, num_wind_zones=2, num_signal_zones=2,
+        p_wind=0.5, p_fail=0.5, horizon=60,
+    )  # fmt: skip
+    env = VecDroneDeliveryEnv(8, cfg, seed=11)
+    space = TargetActions(env.layout)
+    space.reset(env)
+    rng = np.random.default_rng(0)
+    collisions = moved = 0
+    for _ in range(240):
+        legal = space.legal(env.observations)
+        choice = np.where(legal, rng.random(legal.shape), -1.0).argmax(-1)
+        before = env.state.pos.copy()
+        res = env.step(space.to_moves(choice, env))
+        moved += int((env.state.pos != before).any(-1).sum())
+        ended = np.flatnonzero(res.terminated | res.truncated)
+        collisions += sum(res.info["metrics"][w]["drone_collisions"] for w in ended)
+        space.reset(env, ended)
+    assert collisions == 0
+    assert moved > 1000  # the drones did fly

@@ -30,9 +30,10 @@ import torch
 from ceda.agents.masking import legal_actions, legal_actions_torch, neighbour_slots
 from ceda.config import EnvConfig
 from ceda.env.observation import ObservationLayout
-from ceda.env.types import NUM_ACTIONS, PatientStatus
+from ceda.env.types import NUM_ACTIONS, Action, PatientStatus
 from ceda.errors import CedaError
-from ceda.policies.schedulers import FieldCache, drive
+from ceda.planning.hazard import CostField
+from ceda.policies.schedulers import FieldCache, drive, next_cells
 
 if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
@@ -135,8 +136,45 @@ class TargetActions:
             to_patient = (choice[e] < self.m) & (s.status[e, slot[e]] == PatientStatus.ACTIVE)
             target = np.where(to_patient, cells[:, 1] * w + cells[:, 0], zone_cells)
             hover = ~to_patient & (choice[e] != self.land)
-            actions[e] = drive(env, e, steps_f, here, target, hover, ~s.landed[e])
+            act = drive(env, e, steps_f, here, target, hover, ~s.landed[e])
+            actions[e] = separate(env, e, steps_f, here, target, act, ~s.landed[e])
         return actions
+
+
+def separate(
+    env: VecDroneDeliveryEnv,
+    e: int,
+    field: CostField,
+    here: np.ndarray,
+    target: np.ndarray,
+    act: np.ndarray,
+    airborne: np.ndarray,
+) -> np.ndarray:
+    """Moves of world e's airborne drones that can never collide, whatever moves fail.
+
+    A drone may end a step where it is (a failed or blocked move) or where it moves, so
+    every drone keeps out of every other drone's cell, and drone j also out of the cells
+    drones before it move into. Then no two drones can end in one cell or swap. A drone
+    whose move breaks the rule takes its cheapest other move that keeps it, and stays
+    put (``LAND`` away from its zone: an invalid landing, never a collision) if none does.
+    """
+    act = act.copy()
+    graph = env.graphs[e]
+    nxt = next_cells(env, e, here, act)
+    for j in np.flatnonzero(airborne):
+        others = [i for i in np.flatnonzero(airborne) if i != j]
+        banned = {int(here[i]) for i in others} | {int(nxt[i]) for i in others if i < j}
+        if int(nxt[j]) not in banned:
+            continue
+        f = field.fields(np.array([target[j]]))[0]
+        options = [
+            (field.enter[cell] + f[cell], k)
+            for k, cell in enumerate(graph.neighbors[here[j]])
+            if cell < graph.size and int(cell) not in banned
+        ]
+        act[j] = min(options)[1] if options else int(Action.LAND)
+        nxt[j] = next_cells(env, e, here[j : j + 1], act[j : j + 1])[0]
+    return act
 
 
 def make_action_space(

@@ -10,7 +10,6 @@ from ceda.config import EnvConfig
 from ceda.errors import CedaError
 from ceda.policies.base import Policy, make_policy
 
-
 # trained policies that ship with the package (docs/model-card.md)
 SHIPPED = {"ceda": Path(__file__).with_name("shipped") / "ceda.pt"}
 

@@ -228,7 +228,7 @@ def drive(
     return _avoid_drones(env, e, field, here, target, act, airborne, may_stay)
 
 
-def _next_cells(env: VecDroneDeliveryEnv, e: int, here: np.ndarray, act: np.ndarray) -> np.ndarray:
+def next_cells(env: VecDroneDeliveryEnv, e: int, here: np.ndarray, act: np.ndarray) -> np.ndarray:
     nbr = env.graphs[e].neighbors[here]  # [N, 4]
     moving = act < int(Action.LAND)
     nxt = np.where(moving, nbr[np.arange(len(here)), np.minimum(act, 3)], here)
@@ -255,7 +255,7 @@ def _avoid_drones(
     for j in range(1, n):
         if not airborne[j] or act[j] == int(Action.LAND):
             continue
-        nxt = _next_cells(env, e, here, act)
+        nxt = next_cells(env, e, here, act)
         others = [i for i in range(n) if i != j and airborne[i]]
 
         def clashes(cell: int, j: int = j, nxt: np.ndarray = nxt, others: list = others) -> bool:
