@@ -44,10 +44,19 @@ def test_bad_input_is_a_clear_error(args, message):
     assert "Traceback" not in result.output
 
 
-def test_demo_prints_a_metrics_table():
-    result = runner.invoke(app, ["demo", "--episodes", "2", "--set", "env.horizon=60"])
+def test_demo_compares_the_shipped_policy_and_draws_its_episode(tmp_path):
+    import json
+
+    args = ["demo", "--episodes", "3", "--set", "env.horizon=60", "--out", str(tmp_path)]
+    result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
-    assert "naive_nnpw" in result.output and "eta" in result.output
+    for name in ("ceda", "naive_nnpw", "smart_edf", "smart_nnpw"):
+        assert name in result.output
+    table = json.loads((tmp_path / "demo.json").read_text())
+    assert set(table["summaries"]) == {"ceda", "naive_nnpw", "smart_edf", "smart_nnpw"}
+    assert table["summaries"]["ceda"]["eta"]["n"] == 3
+    png = tmp_path / "trajectory.png"
+    assert png.stat().st_size > 10_000  # a drawn map, not an empty canvas
 
 
 def test_evaluate_writes_json_with_spec_records(tmp_path):

@@ -154,6 +154,16 @@ class CedaPolicy:
         return x.reshape(b, n, n * d)
 
     def act(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
+        return self.execute(self.decide(obs, env), env)
+
+    def execute(self, choice: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
+        """The world's moves for the network's choices (identity for primitive moves)."""
+        if self._space is None:
+            self.reset(env)
+        return self._space.to_moves(choice, env)
+
+    def decide(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
+        """The network's (ε-)greedy choices over the legal ones, ``int64[B, N]``."""
         x = self.joint(obs, env)
         with torch.no_grad():
             q = self.net(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)))
@@ -172,4 +182,4 @@ class CedaPolicy:
             else:
                 random_actions = self._rng.integers(0, q.shape[-1], actions.shape)
             actions = np.where(explore, random_actions, actions)
-        return self._space.to_moves(actions, env)
+        return actions

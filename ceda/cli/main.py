@@ -185,7 +185,7 @@ def evaluate_cmd(
 ) -> None:
     """Run seeded episodes of one or more policies; print SPEC §5 metrics with 95% CIs.
 
-    A policy is a registered name (``--list``) or a checkpoint path (``runs/NAME/best.pt``).
+    A policy is a registered name (``--list``), ``ceda`` (shipped) or a ``.pt`` checkpoint.
     """
     import json
 
@@ -197,7 +197,9 @@ def evaluate_cmd(
     from ceda.policies import available
 
     if list_:
-        typer.echo("\n".join(available()))
+        from ceda.policies.resolve import SHIPPED
+
+        typer.echo("\n".join(sorted([*available(), *(f"{n} (shipped)" for n in SHIPPED)])))
         return
     names = [n.strip() for n in compare.split(",") if n.strip()] if compare else [policy]
     try:

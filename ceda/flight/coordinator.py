@@ -152,8 +152,10 @@ class EpisodeLog:
     actual: list[np.ndarray] = field(default_factory=list)  # [N, 3] n, e, height
     error: list[np.ndarray] = field(default_factory=list)  # [N] metres, NaN if untracked
     cells: list[np.ndarray] = field(default_factory=list)  # [N, 2] intended cells (x, y)
-    chosen: list[np.ndarray] = field(default_factory=list)  # [N] policy action
-    applied: list[np.ndarray] = field(default_factory=list)  # [N] action applied, -1 hover
+    # [N] the policy's action (a two-level policy's decision), and the one applied this
+    # tick (-1: hover while the delay queue fills)
+    chosen: list[np.ndarray] = field(default_factory=list)
+    applied: list[np.ndarray] = field(default_factory=list)
     env_step: list[int] = field(default_factory=list)  # world step after the tick
     events: list[dict[str, Any]] = field(default_factory=list)
     record: dict[str, Any] | None = None  # SPEC §5 metrics of the world's episode
@@ -393,6 +395,12 @@ class Coordinator:
     async def _closed_loop(self, env: VecDroneDeliveryEnv) -> None:
         log = self._log
         assert log is not None
+        # a two-level policy (CEDA on target choices) delays its decision, and its path
+        # follower turns the decision into a move when it is applied, from where the drone
+        # is then (an onboard follower); any other policy's moves are delayed as they are
+        two_level = hasattr(self.policy, "decide") and hasattr(self.policy, "execute")
+        decide = self.policy.decide if two_level else self.policy.act
+        execute = self.policy.execute if two_level else (lambda a, env: a)
         cfg, grid, b = self.cfg, self.grid, self.backend
         dt = cfg.tick_s
         queue = DelayQueue(self.condition.delay)
@@ -435,12 +443,12 @@ class Coordinator:
             if hold_world:
                 log.wait_ticks += 1
             else:
-                action = np.asarray(self.policy.act(obs, env), dtype=np.int64).reshape(1, self.n)
+                action = np.asarray(decide(obs, env), dtype=np.int64).reshape(1, self.n)
                 chosen = action[0].copy()
                 due = queue.push(action)
                 if due is not None:
                     landed_before = env.state.landed[0].copy()
-                    res = env.step(due)
+                    res = env.step(execute(due, env))
                     obs = res.obs
                     applied_row = due[0].copy()
                     if res.info["episode_done"][0]:
