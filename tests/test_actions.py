@@ -54,6 +54,24 @@ def test_land_turns_legal_when_the_battery_runs_low_with_patients_waiting():
     assert legal[0, :, 3].tolist() == [False, True]  # only the low drone may land
 
 
+def test_the_failsafe_sends_a_drone_home_whatever_the_network_chooses():
+    env = quiet_env()
+    place_patient(env, 0, 9, 0)  # east, away from drone 0's zone at (0, 0)
+    env.state.status[0, 1] = PatientStatus.EXPIRED
+    space = TargetActions(env.layout)
+    space.reset(env)
+    for _ in range(5):
+        env.step(space.to_moves(np.array([[0, space.wait]]), env))
+    assert env.state.pos[0, 0].tolist() == [5, 0]
+    env.state.battery[0, 0] = 1.5  # no longer covers 5 steps home with the reserve
+    for _ in range(8):
+        res = env.step(space.to_moves(np.array([[0, space.wait]]), env))
+        if res.terminated[0] or env.state.landed[0, 0]:
+            break
+    assert env.state.landed[0, 0] and env.state.pos[0, 0].tolist() == [0, 0]
+    assert env.state.status[0, 0] == PatientStatus.ACTIVE  # abandoned: the battery ruled
+
+
 def test_choosing_a_patient_flies_the_shortest_way_and_delivers():
     env = quiet_env()
     place_patient(env, 0, 6, 3)
@@ -77,6 +95,11 @@ def test_wait_hovers_by_the_zone_and_land_lands_there():
         env.step(space.to_moves(np.array([[space.wait, space.wait]]), env))
         far = np.abs(env.state.pos[0] - zones).sum(axis=1)
         assert (far <= 1).all() and not env.state.landed.any()
+    # patients still to come: "land" is flown as "wait"
+    for _ in range(4):
+        env.step(space.to_moves(np.array([[space.land, space.land]]), env))
+    assert not env.state.landed.any()
+    env.state.status[0] = PatientStatus.EXPIRED  # none to come: "land" lands
     for _ in range(3):
         res = env.step(space.to_moves(np.array([[space.land, space.land]]), env))
         if res.terminated[0]:

@@ -11,13 +11,17 @@ goes to the own landing zone and waits there without landing; ``M + 1`` goes hom
 lands on arrival, legal only while no patient is active in the observation or the own
 battery is below ``b_low`` (the rule every smart baseline follows: never abandon a
 waiting patient unless the battery forces it). A slot whose patient is not active is
-flown as ``M`` (wait). The world still receives primitive moves: each choice becomes the
-first move of the hazard-aware shortest path the smart baselines fly
-(:func:`ceda.policies.schedulers.drive`, which also makes drones give way to each
-other). So the network learns what the paper's agent has to learn and the baselines are
-told (which patient to serve, when to wait, when to land), and not grid path finding
-around 200 obstacle cells from a 5 × 5 window, which measured as its bottleneck
-(docs/model-card.md, "Why target choices").
+flown as ``M`` (wait), and so is ``M + 1`` while patients are still to come.
+
+The world still receives primitive moves: each choice becomes the first move of the
+hazard-aware shortest path the smart baselines fly (:func:`ceda.policies.schedulers.drive`),
+then a separation rule (:func:`separate`) makes sure no two drones can collide. Under
+every choice sits the failsafe the smart baselines use: a drone whose battery no longer
+covers the way home (× 1.2, + 2 units) or whose way home no longer fits before the
+horizon flies home and lands, whatever the network chooses (an autopilot's low-battery
+return-to-launch). So the network learns which patient to serve, when to wait and when
+to land, and not grid path finding around 200 obstacle cells from a 5 × 5 window, which
+measured as the bottleneck of primitive moves (docs/model-card.md, "Why target choices").
 """
 
 from __future__ import annotations
@@ -33,12 +37,14 @@ from ceda.env.observation import ObservationLayout
 from ceda.env.types import NUM_ACTIONS, Action, PatientStatus
 from ceda.errors import CedaError
 from ceda.planning.hazard import CostField
-from ceda.policies.schedulers import FieldCache, drive, next_cells
+from ceda.policies.schedulers import FieldCache, drive, home_costs, must_return, next_cells
 
 if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
 
 ActionSpaceName = Literal["primitive", "targets"]
+# the smart baselines' battery rule (ceda.policies.schedulers.SmartScheduler defaults)
+SAFETY, MARGIN = 1.2, 2.0
 ACTION_SPACES = ("primitive", "targets")
 
 
@@ -91,6 +97,7 @@ class TargetActions:
         self._timers = np.asarray(layout.groups["timers"])
         self._timers_t = torch.from_numpy(self._timers.copy())
         self._fields = FieldCache()
+        self._returning = np.zeros((0, 0), dtype=bool)  # [B, N] forced home (failsafe)
 
     def legal(self, obs: np.ndarray) -> np.ndarray:
         legal = np.ones((*obs.shape[:-1], self.n), dtype=bool)
@@ -110,6 +117,11 @@ class TargetActions:
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         self._fields.forget(worlds)  # a reset world may have a new map
+        shape = (env.num_envs, env.num_drones)
+        if worlds is None or self._returning.shape != shape:
+            self._returning = np.zeros(shape, dtype=bool)
+        else:
+            self._returning[np.asarray(worlds)] = False
 
     def to_moves(self, choice: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
         s, w = env.state, env.cfg.width
@@ -124,18 +136,29 @@ class TargetActions:
                 f"got shape {list(choice.shape)} and range "
                 f"[{choice.min(initial=0)}, {choice.max(initial=0)}]"
             )
+        if self._returning.shape != s.landed.shape:
+            self.reset(env)
         zone_cells = env.zones[:, 1] * w + env.zones[:, 0]
         actions = np.empty_like(choice)
         slot = np.minimum(choice, self.m - 1)
         for e in range(choice.shape[0]):
-            steps_f, _ = self._fields.get(env, e)
+            steps_f, energy_f = self._fields.get(env, e)
             here = s.pos[e, :, 1] * w + s.pos[e, :, 0]
+            # the failsafe return (an autopilot's low-battery RTL, and the mission's end):
+            # the smart baselines' rule, sticky once it fires
+            home_steps, home_energy = home_costs(steps_f, energy_f, zone_cells, here)
+            self._returning[e] |= must_return(env, e, home_steps, home_energy, SAFETY, MARGIN)
             cells = s.roster.cell[e, slot[e]]
             # a slot whose patient is not active (never legal, but a caller may send it)
             # is flown as "wait": no drone parks on a served patient's cell
             to_patient = (choice[e] < self.m) & (s.status[e, slot[e]] == PatientStatus.ACTIVE)
+            to_patient &= ~self._returning[e]
+            # "land" while patients are still to come is flown as "wait" (the dispatcher
+            # knows the roster's size, as the smart baselines do), unless forced home
+            pending = bool((s.status[e] == PatientStatus.PENDING).any())
+            land = self._returning[e] | ((choice[e] == self.land) & ~pending)
             target = np.where(to_patient, cells[:, 1] * w + cells[:, 0], zone_cells)
-            hover = ~to_patient & (choice[e] != self.land)
+            hover = ~to_patient & ~land
             act = drive(env, e, steps_f, here, target, hover, ~s.landed[e])
             actions[e] = separate(env, e, steps_f, here, target, act, ~s.landed[e])
         return actions
