@@ -227,3 +227,78 @@ def test_random_target_choices_never_collide_even_where_moves_fail():
         space.reset(env, ended)
     assert collisions == 0
     assert moved > 1000  # the drones did fly
+
+
+def test_a_decision_held_for_k_steps_is_one_transition_with_discount_gamma_k():
+    from ceda.agents.replay import DecisionFolder
+
+    g = 0.9
+    f = DecisionFolder(g, num_envs=1, num_drones=2, obs_dim=1)
+    obs = [np.full((1, 2, 1), float(t), np.float32) for t in range(6)]
+    r = [np.array([[1.0, 2.0]]) * (t + 1) for t in range(5)]
+    no = np.zeros((1, 2), bool)
+    act = np.array([[3, 4]])
+    out = []
+    for t, decided in enumerate([True, False, False, True, False]):
+        end = np.array([t == 4])
+        ready = f.push(obs[t], act + t, r[t], obs[t + 1], no, ~no, np.array([t == 4]), end,
+                       decided=np.array([decided]))  # fmt: skip
+        out.append(ready)
+    first = out[3]  # closed when the world decided again at t = 3
+    assert first["action"].tolist() == [[3, 4]]
+    np.testing.assert_allclose(first["reward"][0], [1 + g * 2 + g**2 * 3, 2 + g * 4 + g**2 * 6])
+    assert first["discount"][0] == pytest.approx(g**3) and first["next_obs"][0, 0, 0] == 3.0
+    assert not first["done"].any() and not first["terminal"][0]
+    last = out[4]  # the episode's end closes the one pending since t = 3, terminal
+    assert last["action"].tolist() == [[6, 7]] and last["discount"][0] == pytest.approx(g**2)
+    np.testing.assert_allclose(last["reward"][0], [4 + g * 5, 8 + g * 10])
+    assert last["terminal"][0] and last["next_obs"][0, 0, 0] == 5.0
+    assert all(not o for o in out[:3])
+
+
+def test_deciding_every_step_folds_like_one_step_transitions():
+    from ceda.agents.replay import DecisionFolder, NStepFolder
+
+    # the same transitions; a decision's closes one step later (at the next decision)
+    rng = np.random.default_rng(1)
+    a, b = DecisionFolder(0.99, 3, 2, 4), NStepFolder(1, 0.99, 3, 2, 4)
+    xs, ys = [], []
+    for t in range(12):
+        o, o2 = rng.random((3, 2, 4), np.float32), rng.random((3, 2, 4), np.float32)
+        act, r = rng.integers(0, 5, (3, 2)), rng.random((3, 2))
+        done, active = rng.random((3, 2)) < 0.1, rng.random((3, 2)) < 0.9
+        end = (rng.random(3) < 0.2) | (t == 11)
+        term = end & (rng.random(3) < 0.5)  # a termination ends the episode
+        # the next step's observation is this one's next_obs (as in the trainer)
+        xs.append(a.push(o, act, r, o2, done, active, term, end, decided=np.ones(3, bool)))
+        ys.append(b.push(o, act, r, o2, done, active, term, end))
+
+    def cat(parts: list, key: str) -> np.ndarray:
+        return np.concatenate([p[key] for p in parts if p])
+
+    kx, ky = np.argsort(cat(xs, "reward")[:, 0]), np.argsort(cat(ys, "reward")[:, 0])
+    for k in ("obs", "action", "reward", "done", "active", "discount", "terminal"):
+        np.testing.assert_allclose(cat(xs, k)[kx], cat(ys, k)[ky], rtol=1e-6)
+
+
+def test_the_decision_clock_decides_on_events_and_holds_otherwise():
+    from ceda.agents.actions import DecisionClock
+
+    clock = DecisionClock(every=3)
+    legal = np.ones((2, 2, 4), bool)
+    assert clock.due(legal).tolist() == [True, True]  # the first step
+    assert clock.hold(np.array([True, True]), np.array([[1, 2], [3, 0]])).tolist() == [
+        [1, 2], [3, 0],
+    ]  # fmt: skip
+    assert clock.due(legal).tolist() == [False, False]
+    held = clock.hold(np.array([False, False]), np.zeros((2, 2), np.int64))
+    assert held.tolist() == [[1, 2], [3, 0]]  # kept
+    legal[1, 0, 0] = False  # world 1: a patient left (not the held one)
+    assert clock.due(legal).tolist() == [False, True]
+    assert clock.due(legal).tolist() == [True, False]  # world 0: 3 steps since it decided
+    legal[0, 0, 1] = False  # world 0's held choice 1 turned illegal
+    due = clock.due(legal)
+    assert due[0]
+    clock.hold(due, np.array([[0, 2], [3, 0]]))  # world 0 picks a legal choice
+    clock.reset(np.array([1]))
+    assert clock.due(legal).tolist() == [False, True]  # a restarted world decides

@@ -214,3 +214,52 @@ def make_action_space(
 def num_outputs(name: str, num_patients: int) -> int:
     """Network outputs per drone for an action space."""
     return num_patients + 2 if name == "targets" else NUM_ACTIONS
+
+
+class DecisionClock:
+    """When target choices are (re)made: at events, not every step.
+
+    A world decides at its first step, whenever the legal choices of any of its drones
+    change (a patient spawns, is delivered or expires; a drone lands), and at least every
+    ``every`` steps; in between every drone keeps its choice. Re-deciding every step
+    makes a greedy network dither between targets of nearly equal value (measured: a
+    choice switched on 51 % of steps and η fell below random held choices), and it is
+    the commitment that gives choices values far enough apart to learn (SMDP Q-learning
+    over options, Sutton, Precup & Singh 1999; ``ceda.agents.replay.DecisionFolder``).
+    """
+
+    def __init__(self, every: int = 25) -> None:
+        if every < 1:
+            raise CedaError(f"decision interval = {every} must be >= 1 step")
+        self.every = every
+        self.legal: np.ndarray | None = None  # [B, N, A] at the last step
+        self.age = np.zeros(0, dtype=np.int64)  # steps since each world decided
+        self.choice = np.zeros((0, 0), dtype=np.int64)
+
+    def reset(self, worlds: np.ndarray | None = None) -> None:
+        """Worlds that restart decide at their next step (all worlds when None)."""
+        if worlds is None:
+            self.legal = None
+        elif self.legal is not None:
+            self.age[np.asarray(worlds)] = self.every  # forces a decision
+
+    def due(self, legal: np.ndarray) -> np.ndarray:
+        """``bool[B]``: the worlds that decide now (``legal``: ``bool[B, N, A]``)."""
+        b, n = legal.shape[:2]
+        if self.legal is None or self.legal.shape != legal.shape:
+            self.age = np.full(b, self.every, dtype=np.int64)
+            self.choice = np.zeros((b, n), dtype=np.int64)
+            self.legal = legal.copy()
+        changed = (legal != self.legal).any(axis=(1, 2))
+        due = changed | (self.age >= self.every)
+        # a held choice that turned illegal always forces a new decision
+        held = np.take_along_axis(legal, self.choice[..., None], axis=-1)[..., 0]
+        due |= ~held.all(axis=1)
+        self.legal = legal.copy()
+        self.age = np.where(due, 1, self.age + 1)
+        return due
+
+    def hold(self, due: np.ndarray, fresh: np.ndarray) -> np.ndarray:
+        """The choices to fly: ``fresh`` where ``due``, the held ones elsewhere."""
+        self.choice = np.where(due[:, None], fresh, self.choice)
+        return self.choice.copy()

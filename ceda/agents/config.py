@@ -68,6 +68,9 @@ class TrainConfig:
     # paper) or "targets" (a patient slot, wait at home, land; flown by the baselines'
     # hazard-aware path follower), beyond the paper
     action_space: Literal["primitive", "targets"] = "primitive"
+    # targets only: a world re-decides when a drone's legal choices change (a patient
+    # spawns, is served or expires; a drone lands) and at least every this many steps
+    decide_every: int = 25
     grad_clip: float = 1.0
     target_update_episodes: int = 10  # K, hard copy every K finished episodes
     # exploration: exponential from eps_start to eps_end over eps_fraction of the episodes
@@ -106,6 +109,7 @@ class TrainConfig:
             "eval_seed": (0, 2**31 - 1),
             "checkpoint_every": (1, math.inf),
             "threads": (1, 256),
+            "decide_every": (1, 100_000),
         }
         for name, (lo, hi) in ints.items():
             value = getattr(self, name)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from ceda import rng as crng
-from ceda.agents.actions import ACTION_SPACES, make_action_space, num_outputs
+from ceda.agents.actions import ACTION_SPACES, DecisionClock, make_action_space, num_outputs
 from ceda.agents.checkpoint import check_signature, load_checkpoint, signature
 from ceda.agents.masking import masked
 from ceda.agents.network import QNetwork
@@ -47,6 +47,7 @@ class CedaPolicy:
         name: str = "ceda",
         mask_actions: bool = False,
         action_space: str = "primitive",
+        decide_every: int = 25,
     ) -> None:
         if execution not in EXECUTIONS:
             raise CedaError(f"execution {execution!r} is unknown: choose one of {EXECUTIONS}")
@@ -64,6 +65,8 @@ class CedaPolicy:
         self.mask_actions = mask_actions
         self.action_space = action_space
         self._space: Any = None  # built on the first reset (it needs the layout)
+        # target choices are held between events, as in training (DecisionClock)
+        self._clock = DecisionClock(decide_every) if action_space == "targets" else None
         self._rng = np.random.default_rng(seed)
         self._mask: np.ndarray | None = None
         self._seen: np.ndarray | None = None  # [B, receiver, sender, D]
@@ -92,6 +95,7 @@ class CedaPolicy:
             raise CedaError(f"checkpoint {str(path)!r}: weights do not fit: {exc}") from None
         label = Path(path).parent.name or Path(path).stem
         mask = bool(data["config"].get("mask_actions", False))
+        every = int(data["config"].get("decide_every", 25))
         return cls(
             net,
             execution,
@@ -99,12 +103,15 @@ class CedaPolicy:
             name=f"ceda[{label}:{execution}]",
             mask_actions=mask,
             action_space=space,
+            decide_every=every,
         )
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         if self._space is None:
             self._space = make_action_space(self.action_space, env.cfg, self.mask_actions)
         self._space.reset(env, worlds)
+        if self._clock is not None:
+            self._clock.reset(worlds)
         if self.ablate:
             self._mask = ObservationLayout.from_config(env.cfg).mask(*self.ablate)
         if self.execution != "decentralized":
@@ -182,4 +189,6 @@ class CedaPolicy:
             else:
                 random_actions = self._rng.integers(0, q.shape[-1], actions.shape)
             actions = np.where(explore, random_actions, actions)
+        if self._clock is not None:
+            actions = self._clock.hold(self._clock.due(legal), actions)
         return actions

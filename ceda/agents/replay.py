@@ -186,3 +186,70 @@ class NStepFolder:
             "discount": np.full(worlds.size, self.gamma**k, np.float32),
             "terminal": term,
         }
+
+
+class DecisionFolder:
+    """Folds the steps between two decisions of each world into one transition (SMDP).
+
+    ``push`` takes every world-step with ``decided`` (``bool[B]``: the world chose new
+    actions at this step's observation). A world's pending transition is closed when it
+    decides again (bootstrapping from that observation) or its episode ends. Per drone the
+    return is ``Σ_k γ^k r_{t+k}`` up to the step where the drone is done, the discount of
+    the bootstrap ``γ^k`` for ``k`` steps held. Deciding every step gives one-step
+    transitions (as :class:`NStepFolder` with ``n = 1``).
+    """
+
+    def __init__(self, gamma: float, num_envs: int, num_drones: int, obs_dim: int):
+        b, m, d = num_envs, num_drones, obs_dim
+        self.gamma = gamma
+        self.obs = np.zeros((b, m, d), np.float32)
+        self.action = np.zeros((b, m), np.int64)
+        self.ret = np.zeros((b, m), np.float64)
+        self.done = np.zeros((b, m), bool)
+        self.active = np.zeros((b, m), bool)
+        self.k = np.zeros(b, np.int64)  # steps folded so far
+        self.pending = np.zeros(b, bool)
+
+    def push(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        next_obs: np.ndarray,
+        done: np.ndarray,
+        active: np.ndarray,
+        terminal: np.ndarray,
+        episode_end: np.ndarray,
+        decided: np.ndarray,
+    ) -> dict[str, np.ndarray]:
+        out: list[dict[str, np.ndarray]] = []
+        close = np.flatnonzero(decided & self.pending)
+        if close.size:  # the previous decision ends where the new one is made
+            out.append(self._emit(close, obs[close], np.zeros(close.size, bool)))
+        new = np.flatnonzero(decided | ~self.pending)
+        self.obs[new], self.action[new], self.active[new] = obs[new], action[new], active[new]
+        self.ret[new], self.done[new], self.k[new] = 0.0, False, 0
+        self.pending[new] = True
+        alive = ~self.done
+        self.ret += np.where(alive, (self.gamma**self.k)[:, None] * reward, 0.0)
+        self.done |= done
+        self.k += 1
+        end = np.flatnonzero(episode_end)
+        if end.size:
+            out.append(self._emit(end, next_obs[end], terminal[end]))
+            self.pending[end] = False
+        if not out:
+            return {}
+        return {key: np.concatenate([o[key] for o in out]) for key in out[0]}
+
+    def _emit(self, w: np.ndarray, next_obs: np.ndarray, terminal: np.ndarray) -> dict:
+        return {
+            "obs": self.obs[w].copy(),
+            "action": self.action[w].copy(),
+            "reward": self.ret[w].astype(np.float32),
+            "next_obs": np.asarray(next_obs, np.float32),
+            "done": self.done[w].copy(),  # the terminal flag stops every bootstrap
+            "active": self.active[w].copy(),
+            "discount": (self.gamma ** self.k[w]).astype(np.float32),
+            "terminal": np.asarray(terminal, bool),
+        }

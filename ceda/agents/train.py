@@ -30,7 +30,7 @@ import numpy as np
 import torch
 import yaml
 
-from ceda.agents.actions import make_action_space, num_outputs
+from ceda.agents.actions import DecisionClock, make_action_space, num_outputs
 from ceda.agents.checkpoint import (
     CheckpointError,
     check_signature,
@@ -43,7 +43,7 @@ from ceda.agents.dqn import update
 from ceda.agents.masking import masked
 from ceda.agents.network import QNetwork
 from ceda.agents.policy import CedaPolicy
-from ceda.agents.replay import JointReplayBuffer, NStepFolder
+from ceda.agents.replay import DecisionFolder, JointReplayBuffer, NStepFolder
 from ceda.agents.schedules import epsilon_at, learning_rate
 from ceda.config import write_text_atomic
 from ceda.env.core import VecDroneDeliveryEnv
@@ -202,7 +202,10 @@ class RunLog:
 
 def evaluate_greedy(net: QNetwork, cfg: TrainConfig) -> dict[str, dict[str, float]]:
     policy = CedaPolicy(
-        copy.deepcopy(net), mask_actions=cfg.mask_actions, action_space=cfg.action_space
+        copy.deepcopy(net),
+        mask_actions=cfg.mask_actions,
+        action_space=cfg.action_space,
+        decide_every=cfg.decide_every,
     )
     records = run_episodes(
         policy, cfg.env, cfg.eval_episodes, seed=cfg.eval_seed, num_envs=min(8, cfg.eval_episodes)
@@ -274,7 +277,15 @@ def train(
     log = RunLog(out, n, c.episodes_done if resume else None)
     result = TrainResult(out, c)
     space = make_action_space(cfg.action_space, cfg.env, cfg.mask_actions)
-    folder = NStepFolder(cfg.n_step, cfg.gamma, b, n, cfg.env.obs_dim)
+    # target choices are held between events and learned over the steps they were held
+    # (ceda/agents/actions.py DecisionClock); primitive moves are decided every step
+    clock = DecisionClock(cfg.decide_every) if cfg.action_space == "targets" else None
+    if clock is None:
+        folder: NStepFolder | DecisionFolder = NStepFolder(
+            cfg.n_step, cfg.gamma, b, n, cfg.env.obs_dim
+        )
+    else:
+        folder = DecisionFolder(cfg.gamma, b, n, cfg.env.obs_dim)
 
     def evaluate_now() -> None:
         wall = wall0 + time.perf_counter() - t0
@@ -329,13 +340,21 @@ def train(
             if cfg.explore_hold > 1.0:  # keep a held exploratory choice while it is legal
                 random_actions, explore = hold.choose(random_actions, explore, legal, rng)
             actions = np.where(explore, random_actions, actions)
+            if clock is not None:  # only worlds at a decision point take the new choices
+                assert legal is not None
+                decided = clock.due(legal)
+                actions = clock.hold(decided, actions)
 
             # ---- step the worlds and store the joint transitions
             active = ~env.state.landed if cfg.mask_landed else np.ones((b, n), bool)
             res = env.step(space.to_moves(actions, env))
             terminated, ended = res.terminated, res.terminated | res.truncated
             done = terminated[:, None] | (env.state.landed & cfg.mask_landed)  # no bootstrap
-            ready = folder.push(obs, actions, res.reward, res.obs, done, active, terminated, ended)
+            step = (obs, actions, res.reward, res.obs, done, active, terminated, ended)
+            if isinstance(folder, DecisionFolder):
+                ready = folder.push(*step, decided=decided)
+            else:
+                ready = folder.push(*step)
             if ready:
                 buffer.add(**ready)
             c.env_steps += b
@@ -423,6 +442,8 @@ def train(
                 )
                 space.reset(env, finished)
                 hold.left[finished] = 0
+                if clock is not None:
+                    clock.reset(finished)
         if c.episodes_done < cfg.episodes and c.episodes_done != stop_at:  # step budget
             if c.env_steps >= budget:
                 evaluate_now()

@@ -1,13 +1,14 @@
 # The improved preset with target choices instead of primitive moves (beyond the paper,
 # ceda/agents/actions.py): the network picks a patient slot, "wait at home" or "land"
-# for each drone every step, and the baselines' hazard-aware path follower flies it.
+# for each drone at events (held in between), and the baselines' hazard-aware path
+# follower flies it.
 # This is the preset of the shipped policy (docs/model-card.md).
 preset: targets
 scenario: baseline
 episodes: 800
 num_envs: 8                # collect from 8 worlds at once through the batched core
-updates_per_step: 0.5      # one update per 2 world-steps (the update is the bottleneck)
-learning_starts: 2000
+updates_per_step: 0.125    # one update per batched step of the 8 worlds (~2 per decision)
+learning_starts: 500        # decision transitions (one per held choice)
 hidden: [256, 256, 128]
 dueling: false             # measured: worse on the small world (0.24 with vs 0.35 without)
 buffer_size: 200000
@@ -28,8 +29,7 @@ target_update_episodes: 10
 eps_start: 1.0
 eps_end: 0.05
 eps_fraction: 0.3
-explore_hold: 25           # an exploratory target is held ~25 steps (one random target
-                           # per step only dithers around the start cell)
+decide_every: 25           # choices are held between events, re-decided at least every 25 steps
 env:
   reward:
     # training reward only (evaluation metrics do not depend on it): an early
