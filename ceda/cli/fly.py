@@ -81,7 +81,11 @@ def register(app: typer.Typer) -> None:
         ] = 0.5,
         sync_tolerance: Annotated[
             float | None,
-            typer.Option(help="Hold the world while a vehicle lags its cell by more (m)."),
+            typer.Option(
+                min=0.0,
+                help="Hold the world while a vehicle lags its cell by more (m; default one "
+                "cell; 0: never, the world steps at the tick rate whatever the vehicles do).",
+            ),
         ] = None,
         speed_factor: Annotated[
             float,
@@ -157,7 +161,10 @@ def register(app: typer.Typer) -> None:
                 origin_east_m=east,
                 feedforward_gain=feedforward,
                 max_ticks=max_ticks,
-                sync_tolerance_m=sync_tolerance,
+                # the world never runs more than one cell ahead of a vehicle by default
+                sync_tolerance_m=(
+                    cell_size if sync_tolerance is None else (sync_tolerance or None)
+                ),
                 telemetry_timeout_s=telemetry_timeout,
             )
             pol = resolve_policy(policy, env_cfg)

@@ -411,7 +411,8 @@ class Coordinator:
         done = False
         cap = cfg.max_ticks
         if cap is None:  # generous: the horizon, the delay fill and waits for the vehicles
-            cap = 2 * self.env_config.horizon + self.condition.delay + 100
+            waits = 3 if cfg.sync_tolerance_m is not None else 1
+            cap = (1 + waits) * self.env_config.horizon + self.condition.delay + 100
         self._event("loop", delay=self.condition.delay)
         b.set_wind_cells(self._wind_cells(env))
         t0 = b.now()
