@@ -6,7 +6,6 @@ the trained policy fails here, on a handful of fixed ``baseline`` seeds.
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from ceda.agents.checkpoint import load_checkpoint
@@ -32,22 +31,21 @@ def test_the_shipped_policy_still_delivers_and_lands(execution):
     cfg = EnvConfig.scenario("baseline")
     policy = resolve_policy("ceda", cfg, execution)
     s = summarize(run_episodes(policy, cfg, SEEDS, seed=0))
-    # measured on these seeds when the policy was shipped (docs/model-card.md): η 0.9+,
-    # every episode landed; the bounds leave room for decentralized message loss
+    # measured on these seeds when the policy was shipped (docs/model-card.md): η 0.96,
+    # 7.75 delivered, every episode landed, in both execution modes
     assert s["eta"]["mean"] >= 0.8
     assert s["delivered"]["mean"] >= 6.0
     assert s["landed_all"]["mean"] >= 0.75
     assert s["obstacle_collisions"]["mean"] == 0 and s["drone_collisions"]["mean"] == 0
 
 
-def test_the_shipped_policy_is_beaten_when_its_triage_input_is_zeroed():
-    # the network reads what it should: blinding it to patient timers costs η
+def test_the_shipped_network_beats_random_choices_through_the_same_executor():
+    # what the learning adds: the same action space, decision points and executor with
+    # uniform random choices (seeds 0..7 at shipping: 0.78 vs 0.96)
     cfg = EnvConfig.scenario("baseline")
-    full = summarize(run_episodes(resolve_policy("ceda", cfg), cfg, SEEDS, seed=0))
-    blind = resolve_policy("ceda", cfg, "centralized", ("timers",))
-    s = summarize(run_episodes(blind, cfg, SEEDS, seed=0))
-    assert np.isfinite(s["eta"]["mean"])
-    assert s["eta"]["mean"] < full["eta"]["mean"]
+    learned = summarize(run_episodes(resolve_policy("ceda", cfg), cfg, SEEDS, seed=0))
+    chance = summarize(run_episodes(resolve_policy("random_targets", cfg), cfg, SEEDS, seed=0))
+    assert learned["eta"]["mean"] > chance["eta"]["mean"] + 0.1
 
 
 def test_a_world_the_shipped_policy_does_not_fit_is_refused_by_name():

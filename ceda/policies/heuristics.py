@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -72,3 +72,34 @@ class NaiveNNPW:
             score = s.weight[e, idx][None, :] / (d + self.eps)
             target[e] = cells[np.argmax(score, axis=1)]
         return _moves_towards(env, target)
+
+
+@register("random_targets")
+class RandomTargetsPolicy:
+    """Uniform random legal target choices, held between events and flown by the shipped
+    CEDA policy's executor (``ceda.agents.actions``): what that action space gives with
+    no learning at all, the floor the trained network is measured against."""
+
+    name = "random_targets"
+
+    def __init__(self, seed: int = 0, decide_every: int = 25) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._every = decide_every
+        self._space: Any = None
+        self._clock: Any = None
+
+    def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
+        from ceda.agents.actions import DecisionClock, make_action_space  # no import cycle
+
+        if self._space is None:
+            self._space = make_action_space("targets", env.cfg)
+            self._clock = DecisionClock(self._every)
+        self._space.reset(env, worlds)
+        self._clock.reset(worlds)
+
+    def act(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
+        if self._space is None:
+            self.reset(env)
+        legal = self._space.legal(obs)
+        fresh = np.where(legal, self._rng.random(legal.shape), -1.0).argmax(-1)
+        return self._space.to_moves(self._clock.hold(self._clock.due(legal), fresh), env)

@@ -5,9 +5,10 @@
 # This is the preset of the shipped policy (docs/model-card.md).
 preset: targets
 scenario: baseline
-episodes: 800
+episodes: 600
 num_envs: 8                # collect from 8 worlds at once through the batched core
-updates_per_step: 0.125    # one update per batched step of the 8 worlds (~2 per decision)
+updates_per_step: 0.03125  # one update per 4 batched steps of the 8 worlds; measured:
+                           # 4x as many (0.125) overfit the few decision transitions
 learning_starts: 500        # decision transitions (one per held choice)
 hidden: [256, 256, 128]
 dueling: false             # measured: worse on the small world (0.24 with vs 0.35 without)
