@@ -383,7 +383,7 @@ def test_fly_command_writes_json_and_figures(tmp_path):
     assert cond["episodes"][0]["battery"][0] <= 35.0
     assert cond["summary"]["tracking_mean_m"]["n"] == 2
     assert len(cond["tracking_curve"]["mean"]) == 40
-    assert data["policy"] == "smart_edf" and data["flight"]["tick_hz"] == 4.0
+    assert data["policy"] == "ceda" and data["flight"]["tick_hz"] == 4.0
     for name in ("trajectories", "tracking_error", "conditions"):
         assert (out / f"flight_{name}.png").stat().st_size > 5000
 

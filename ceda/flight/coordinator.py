@@ -60,8 +60,8 @@ from ceda.flight.geometry import GridFrame
 from ceda.flight.vehicle import LandedState
 from ceda.policies.base import Policy
 
-# `ceda fly --policy` default until a trained CEDA policy is registered under a name
-DEFAULT_POLICY = "smart_edf"
+# `ceda fly --policy` default: the shipped trained policy (docs/model-card.md)
+DEFAULT_POLICY = "ceda"
 RETURN_STACK_M = 2.0  # vertical spacing of the return legs (drone i at altitude + 2 i m)
 
 
