@@ -213,7 +213,9 @@ def test_interrupted_run_resumes_with_the_unfinished_jobs(tmp_path):
     assert second.exit_code == 0, second.output
     log = last_run(out)
     assert sorted(log["cached"]) == sorted(done)
-    assert len(log["computed"]) == 9 - 4 and not set(log["computed"]) & set(done)
+    # the 3 x 3 grid for the shipped CEDA policy and smart_edf
+    assert len(list((out / "jobs" / "stress").glob("*.json"))) == 18
+    assert len(log["computed"]) == 18 - 4 and not set(log["computed"]) & set(done)
     assert (out / "stress_heatmaps.png").is_file()
 
 
