@@ -255,7 +255,8 @@ def train(
     online = build_network(cfg)
     target = build_network(cfg)
     target.load_state_dict(online.state_dict())
-    optimizer = torch.optim.Adam(online.parameters(), lr=cfg.lr)
+    # fused Adam: 9–11 % faster per update on this CPU (benchmarks/learner_micro.py)
+    optimizer = torch.optim.Adam(online.parameters(), lr=cfg.lr, fused=True)
     buffer = JointReplayBuffer(cfg.buffer_size, n, cfg.env.obs_dim)
     c = Counters()
     if resume:
