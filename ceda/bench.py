@@ -160,7 +160,7 @@ def bench_training(quick: bool, repeats: int) -> list[dict[str, Any]]:
         rows.append(_row(f"{preset}: replay sample batch={cfg.batch_size}", rates, "batches/s"))
         torch.set_num_threads(cfg.threads)
         online, target = build_network(cfg), build_network(cfg)
-        opt = torch.optim.Adam(online.parameters(), lr=cfg.lr)
+        opt = torch.optim.Adam(online.parameters(), lr=cfg.lr, fused=True)  # as the trainer
         n = 30 if quick else 150
         rates = []
         for _ in range(repeats):
