@@ -18,6 +18,7 @@ from ceda.env.observation import ObservationLayout
 from ceda.env.types import Action, PatientStatus
 from ceda.errors import CedaError, ConfigError
 from tests.conftest import clear_patients, place_patient, quiet_config
+from tests.test_agents import tiny
 
 
 def quiet_env(**over) -> VecDroneDeliveryEnv:
@@ -154,22 +155,9 @@ def test_an_exploration_hold_repeats_its_choice_until_it_turns_illegal():
 
 
 def tiny_targets(**over) -> TrainConfig:
+    """The learner tests' tiny run (tests/test_agents.py), on target choices."""
     env = quiet_config(num_patients=2, n_init=2, horizon=30, num_obstacles=4).to_dict()
-    base = dict(
-        action_space="targets",
-        explore_hold=5.0,
-        episodes=4,
-        batch_size=8,
-        learning_starts=8,
-        buffer_size=500,
-        hidden=[16],
-        eval_every=0,
-        eval_episodes=2,
-        checkpoint_every=2,
-        env=env,
-    )
-    base.update(over)
-    return TrainConfig.from_dict(base)
+    return tiny(action_space="targets", explore_hold=5.0, episodes=4, env=env, **over)
 
 
 def test_training_on_target_choices_stores_only_legal_choices_and_reloads(tmp_path):
