@@ -26,7 +26,7 @@ measured as the bottleneck of primitive moves (docs/model-card.md, "Why target c
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Literal, Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import torch
@@ -37,14 +37,19 @@ from ceda.env.observation import ObservationLayout
 from ceda.env.types import NUM_ACTIONS, Action, PatientStatus
 from ceda.errors import CedaError
 from ceda.planning.hazard import CostField
-from ceda.policies.schedulers import FieldCache, drive, home_costs, must_return, next_cells
+from ceda.policies.schedulers import (
+    MARGIN,
+    SAFETY,
+    FieldCache,
+    drive,
+    home_costs,
+    must_return,
+    next_cells,
+)
 
 if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
 
-ActionSpaceName = Literal["primitive", "targets"]
-# the smart baselines' battery rule (ceda.policies.schedulers.SmartScheduler defaults)
-SAFETY, MARGIN = 1.2, 2.0
 ACTION_SPACES = ("primitive", "targets")
 
 
@@ -88,7 +93,6 @@ class TargetActions:
 
     def __init__(self, layout: ObservationLayout, low_battery: float = 0.2) -> None:
         """``low_battery``: ``b_low`` as a fraction of the capacity (the observed scale)."""
-        self.layout = layout
         self.low_battery = low_battery
         self._battery = int(layout.groups["battery"][0])
         self.m = layout.num_patients

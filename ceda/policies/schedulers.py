@@ -31,6 +31,8 @@ if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
 
 RULES = ("edf", "nnpw", "slf", "pds")
+# the battery rule's reserve: expected energy (and steps) home × SAFETY + MARGIN units
+SAFETY, MARGIN = 1.2, 2.0
 
 
 def priority(rule: str, cost: np.ndarray, timer: np.ndarray, weight: np.ndarray) -> np.ndarray:
@@ -70,7 +72,7 @@ def greedy_claims(key: np.ndarray) -> np.ndarray:
 class SmartScheduler:
     """Claim-based, hazard-aware, battery-aware scheduler with a priority rule."""
 
-    def __init__(self, rule: str, safety: float = 1.2, margin: float = 2.0) -> None:
+    def __init__(self, rule: str, safety: float = SAFETY, margin: float = MARGIN) -> None:
         if rule not in RULES:
             raise ValueError(f"rule {rule!r} is unknown: choose one of {', '.join(RULES)}")
         self.rule = rule

@@ -34,7 +34,7 @@ from ceda.errors import CedaError
 from ceda.planning.grid import UNREACHABLE
 from ceda.planning.routing import TIME_SCALE, RoutingProblem, SolverSettings, solve
 from ceda.policies.base import register
-from ceda.policies.schedulers import FieldCache, drive, home_costs, must_return
+from ceda.policies.schedulers import MARGIN, SAFETY, FieldCache, drive, home_costs, must_return
 
 if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
@@ -57,8 +57,8 @@ class RollingHorizonVRP:
         search: str = "descent",
         time_limit_ms: float = 50.0,
         lateness: float = 1.0,
-        safety: float = 1.2,
-        margin: float = 2.0,
+        safety: float = SAFETY,
+        margin: float = MARGIN,
     ) -> None:
         if isinstance(replan_every, bool) or not isinstance(replan_every, int) or replan_every < 1:
             raise CedaError(f"replan_every = {replan_every!r} must be an integer >= 1")
