@@ -98,6 +98,9 @@ class EnvConfig:
     # drones
     num_drones: int = 2
     landing_zones: tuple[tuple[int, int], ...] | None = None  # None: default corners
+    # where each drone is at reset (SPEC §1, amended 2026-12-15): None = each landing zone
+    # moved 10 cells toward the grid centre; "zones" = on its landing zone (the old reading)
+    start_cells: tuple[tuple[int, int], ...] | Literal["zones"] | None = None
     # episode and patients
     horizon: int = 800
     num_patients: int = 8  # M, the roster size
@@ -190,6 +193,7 @@ class EnvConfig:
         if not isinstance(self.reward, RewardConfig):
             raise ConfigError(f"env.reward = {self.reward!r} must be a RewardConfig")
         self._check_landing_zones()
+        self._check_start_cells()
 
     def _check_landing_zones(self) -> None:
         zones = self.landing_zones
@@ -209,14 +213,53 @@ class EnvConfig:
         if len(set(map(tuple, zones))) != len(zones):
             raise ConfigError(f"env.landing_zones = {zones!r} must be distinct cells")
 
+    def _check_start_cells(self) -> None:
+        starts = self.start_cells
+        if starts is None or starts == "zones":
+            return
+        if isinstance(starts, str):
+            raise ConfigError(
+                f"env.start_cells = {starts!r} is not allowed: give one (x, y) cell per drone, "
+                "'zones', or null for the default"
+            )
+        if len(starts) != self.num_drones:
+            raise ConfigError(
+                f"env.start_cells has {len(starts)} entries, but env.num_drones = "
+                f"{self.num_drones}: give one (x, y) cell per drone"
+            )
+        for i, cell in enumerate(starts):
+            if len(cell) != 2:
+                raise ConfigError(f"env.start_cells[{i}] = {cell!r} must be an (x, y) pair")
+            _check_int(f"env.start_cells[{i}].x", cell[0], 0, self.width - 1)
+            _check_int(f"env.start_cells[{i}].y", cell[1], 0, self.height - 1)
+        if len(set(map(tuple, starts))) != len(starts):
+            raise ConfigError(f"env.start_cells = {starts!r} must be distinct cells")
+        zones = self.zones
+        for i, cell in enumerate(starts):
+            for j, zone in enumerate(zones):
+                if j != i and tuple(cell) == zone:
+                    raise ConfigError(
+                        f"env.start_cells[{i}] = {list(cell)!r} is drone {j}'s landing zone: "
+                        "a drone may start on its own zone only"
+                    )
+
     # derived quantities -------------------------------------------------------------
 
     @property
     def zones(self) -> tuple[tuple[int, int], ...]:
-        """Landing zone (= start cell) of each drone, ``(x, y)``."""
+        """Landing zone of each drone, ``(x, y)``."""
         if self.landing_zones is not None:
             return tuple((int(x), int(y)) for x, y in self.landing_zones)
         return default_landing_zones(self.num_drones, self.width, self.height)
+
+    @property
+    def starts(self) -> tuple[tuple[int, int], ...]:
+        """Start cell of each drone at reset, ``(x, y)`` (SPEC §1)."""
+        if self.start_cells == "zones":
+            return self.zones
+        if self.start_cells is not None:
+            return tuple((int(x), int(y)) for x, y in self.start_cells)
+        return default_start_cells(self.zones, self.width, self.height)
 
     @property
     def view_size(self) -> int:
@@ -287,6 +330,40 @@ def default_landing_zones(n: int, width: int, height: int) -> tuple[tuple[int, i
             raise ConfigError(f"env.num_drones = {n} is too many for a {width}x{height} grid")
         k += 1
     return tuple(zones)
+
+
+START_OFFSET = 10  # cells a default start cell lies from its landing zone, toward the centre
+
+
+def default_start_cells(
+    zones: tuple[tuple[int, int], ...], width: int, height: int
+) -> tuple[tuple[int, int], ...]:
+    """Each landing zone moved ``START_OFFSET`` cells toward the grid centre on both axes,
+    never past it (SPEC §1: (12, 12) and (37, 37) on 50 × 50). A cell already taken by a
+    zone or an earlier start moves to the nearest free one (Manhattan ring, fixed order),
+    so small grids and large fleets still get distinct start cells off every zone."""
+    taken = set(zones)
+    starts: list[tuple[int, int]] = []
+    cx, cy = (width - 1) / 2, (height - 1) / 2
+    for x, y in zones:
+        sx = x + int(math.copysign(min(START_OFFSET, int(abs(cx - x))), cx - x))
+        sy = y + int(math.copysign(min(START_OFFSET, int(abs(cy - y))), cy - y))
+        cell = _nearest_free((sx, sy), taken, width, height)
+        taken.add(cell)
+        starts.append(cell)
+    return tuple(starts)
+
+
+def _nearest_free(
+    cell: tuple[int, int], taken: set[tuple[int, int]], width: int, height: int
+) -> tuple[int, int]:
+    for r in range(width + height):
+        for dx in range(-r, r + 1):
+            for dy in sorted({r - abs(dx), abs(dx) - r}):
+                c = (cell[0] + dx, cell[1] + dy)
+                if 0 <= c[0] < width and 0 <= c[1] < height and c not in taken:
+                    return c
+    raise ConfigError(f"env.num_drones = {len(taken)} leaves no free start cell")
 
 
 # Named scenarios of SPEC §7 (differences from the defaults).

@@ -10,13 +10,18 @@ from ceda.env import PatientStatus, VecDroneDeliveryEnv
 
 
 def quiet_config(**overrides) -> EnvConfig:
-    """A 10 × 10 world with no obstacles and no hazards (rules are then set by hand)."""
+    """A 10 × 10 world with no obstacles and no hazards (rules are then set by hand).
+
+    Drones start on their landing zones here (``start_cells: zones``), the hand-set
+    fixture the rule tests were written on; the default start cells have their own tests
+    (``tests/test_start_cells.py``)."""
     base = dict(
         width=10,
         height=10,
         num_obstacles=0,
         num_drones=2,
         landing_zones=((0, 0), (9, 9)),
+        start_cells="zones",
         num_patients=2,
         n_init=0,
         spawn_interval=10_000,

@@ -237,7 +237,7 @@ class ReferenceEnv(VecDroneDeliveryEnv):
             for name, value in roster.items():
                 getattr(s.roster, name)[e] = value
         s.t[envs] = 0
-        s.pos[envs] = self.zones[None]
+        s.pos[envs] = np.asarray(cfg.starts, dtype=np.int64)[None]  # SPEC §1 start cells
         s.battery[envs] = cfg.battery_capacity * cfg.initial_battery
         s.landed[envs] = False
         s.status[envs] = PatientStatus.PENDING

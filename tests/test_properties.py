@@ -42,6 +42,7 @@ def configs(draw) -> EnvConfig:
         drain_wind=draw(st.floats(0, 5)),
         monotone_delivery=draw(st.booleans()),
         decay_rate_scale=draw(st.sampled_from([0.5, 1.0, 2.0, 10.0])),
+        start_cells=draw(st.sampled_from([None, "zones"])),
     )
 
 
@@ -55,10 +56,12 @@ def test_world_invariants(cfg: EnvConfig, seed: int, action_seed: int) -> None:
     rng = np.random.default_rng(action_seed)
     space_ok = lambda o: np.isfinite(o).all() and (o >= -1).all() and (o <= 1).all()  # noqa: E731
     assert space_ok(env.observations)
+    assert (s.pos == np.asarray(cfg.starts)[None]).all()  # every drone on its start cell
     for world in range(b):
         grid = s.obstacles[world, p : p + cfg.height, p : p + cfg.width]
         assert grid.sum() == cfg.num_obstacles
         assert _connected(~grid)
+        assert not any(grid[y, x] for x, y in cfg.zones + cfg.starts)
     episodes = 0
     for _ in range(cfg.horizon + 5):
         pos_before, battery_before, landed_before = s.pos.copy(), s.battery.copy(), s.landed.copy()

@@ -85,7 +85,9 @@ class TrainConfig:
     # bookkeeping
     eval_every: int = 200  # episodes between greedy evaluations (0: only at the end)
     eval_episodes: int = 20
-    eval_seed: int = 0  # evaluation episode i uses seed eval_seed + i (as `ceda evaluate`)
+    # greedy evaluation episode i uses seed eval_seed + i: validation seeds by default, so
+    # best.pt is chosen on worlds no report uses (reports use seeds 0–99)
+    eval_seed: int = 100_000
     checkpoint_every: int = 50  # episodes between checkpoints
     save_replay: bool = True  # store the replay buffer with each checkpoint (exact resume)
     threads: int = 1  # torch intra-op threads (1 is fastest on a busy 2-core machine)

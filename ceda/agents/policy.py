@@ -6,7 +6,7 @@ observation it received from that partner. Each step a partner's message arrives
 the sender or the receiver is in a low-signal cell and the message is lost (probability
 ``p_fail``, drawn from the counter-based stream ``STREAM_MESSAGE``, so runs are
 reproducible); a lost message leaves the stale copy. At reset every drone knows every
-partner's first observation (they start together at their landing zones' base).
+partner's first observation (the fleet's pre-flight briefing at the start cells).
 """
 
 from __future__ import annotations

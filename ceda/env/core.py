@@ -86,6 +86,7 @@ class VecDroneDeliveryEnv:
         self.layout = ObservationLayout.from_config(cfg)
         self.obs_dim = cfg.obs_dim
         self.zones = np.asarray(cfg.zones, dtype=np.int64)  # [N, 2]
+        self.starts = np.asarray(cfg.starts, dtype=np.int64)  # [N, 2], where drones reset
         self._builder = ObservationBuilder(cfg)
         self._pad = cfg.view_radius
         self._fixed_map: np.ndarray | None = None
@@ -225,7 +226,7 @@ class VecDroneDeliveryEnv:
         for name in _ROSTER_FIELDS:
             getattr(s.roster, name)[envs] = np.stack([r[name] for r in rosters])
         s.t[envs] = 0
-        s.pos[envs] = self.zones[None]
+        s.pos[envs] = self.starts[None]
         s.battery[envs] = cfg.battery_capacity * cfg.initial_battery
         s.landed[envs] = False
         s.status[envs] = _PENDING

@@ -26,12 +26,14 @@ def make_obstacle_map(cfg: EnvConfig, rng: np.random.Generator) -> np.ndarray:
 
     ``clustered`` grows blobs of 4–16 cells (debris, buildings); ``uniform`` scatters
     single cells. A cell is only added if every free cell stays 4-connected to every
-    other (so to every landing zone); landing zones and their 4-neighbours stay free.
+    other (so to every landing zone and start cell); landing zones, start cells and their
+    4-neighbours stay free. With ``start_cells: zones`` the protected set, and so the map of
+    a ``map_seed``, is the one of the earlier start-on-the-zone reading.
     """
     h, w = cfg.height, cfg.width
     obstacles = np.zeros((h, w), dtype=bool)
     protected = np.zeros((h, w), dtype=bool)
-    for x, y in cfg.zones:
+    for x, y in dict.fromkeys(cfg.zones + cfg.starts):
         protected[y, x] = True
         for dx, dy in ((0, 1), (0, -1), (-1, 0), (1, 0)):
             if 0 <= x + dx < w and 0 <= y + dy < h:
@@ -81,13 +83,13 @@ def make_obstacle_map(cfg: EnvConfig, rng: np.random.Generator) -> np.ndarray:
 def draw_roster(cfg: EnvConfig, obstacles: np.ndarray, rng: np.random.Generator) -> dict:
     """Draw one episode's whole roster (SPEC §1, decided there).
 
-    Cells are distinct free cells that are not landing zones, so no two roster patients
-    can ever share a cell, whatever the policy does.
+    Cells are distinct free cells that are not landing zones or start cells, so no two
+    roster patients can ever share a cell, whatever the policy does.
     """
     m = cfg.num_patients
     w = obstacles.shape[1]
     allowed = ~obstacles.copy()
-    for x, y in cfg.zones:
+    for x, y in cfg.zones + cfg.starts:
         allowed[y, x] = False
     candidates = np.flatnonzero(allowed)
     flat = rng.choice(candidates, size=m, replace=False)
