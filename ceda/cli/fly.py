@@ -115,7 +115,8 @@ def register(app: typer.Typer) -> None:
         environment; each tick the vehicles are sent to the cells it decided. See
         docs/flight.md.
         """
-        from ceda.cli.main import _fail, build_env_config
+        from ceda.cli.common import build_env_config
+        from ceda.cli.common import fail as _fail
         from ceda.env.core import VecDroneDeliveryEnv
         from ceda.errors import CedaError
         from ceda.flight import report

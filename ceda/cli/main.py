@@ -9,8 +9,14 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from ceda.config import EnvConfig, apply_overrides, write_text_atomic
+from ceda.cli.common import ConfigOpt, ScenarioOpt, SetOpt, build_env_config, fail, json_clean
+from ceda.config import EnvConfig, write_text_atomic
 from ceda.errors import CedaError
+
+# the shared helpers live in ceda.cli.common; build_env_config and _fail (the old name of
+# fail) stay importable from here for code written against this module
+__all__ = ["app", "build_env_config", "main"]
+_fail = fail
 
 app = typer.Typer(
     help="CEDA: cooperative multi-drone medical delivery (environment, policies, evaluation).",
@@ -18,37 +24,6 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-
-ScenarioOpt = Annotated[str, typer.Option("--scenario", help="Named scenario (SPEC §7).")]
-SetOpt = Annotated[
-    list[str] | None,
-    typer.Option("--set", help="Override a config field, e.g. --set env.p_fail=0.6 (repeatable)."),
-]
-ConfigOpt = Annotated[
-    Path | None,
-    typer.Option("--config", help="YAML file with an 'env:' section (or env fields)."),
-]
-
-
-def build_env_config(
-    scenario: str, overrides: list[str] | None, config: Path | None = None
-) -> EnvConfig:
-    """Scenario, then a YAML file, then ``--set`` overrides (later wins)."""
-    cfg = EnvConfig.scenario(scenario)
-    if config is not None:
-        from ceda.config import load_yaml_mapping
-
-        data = load_yaml_mapping(config)
-        data = data.get("env", data)
-        cfg = apply_overrides(cfg, {f"env.{k}": v for k, v in data.items()}, prefix="env")
-    if overrides:
-        cfg = apply_overrides(cfg, overrides, prefix="env")
-    return cfg
-
-
-def _fail(exc: Exception) -> None:
-    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(2)
 
 
 @app.command("config")
@@ -66,7 +41,7 @@ def config_cmd(
     try:
         cfg = build_env_config(scenario, set_, config)
     except CedaError as exc:
-        _fail(exc)
+        fail(exc)
     text = yaml.safe_dump({"env": cfg.to_dict()}, sort_keys=False)
     if out is None:
         typer.echo(text, nl=False)
@@ -101,7 +76,7 @@ def demo_cmd(
         names = ["ceda", "naive_nnpw", "smart_edf", "smart_nnpw"]
         policies = {name: resolve_policy(name, cfg) for name in names}
     except CedaError as exc:
-        _fail(exc)
+        fail(exc)
     summaries, records = {}, {}
     for name, pol in policies.items():
         records[name] = run_episodes(pol, cfg, episodes, seed=seed)
@@ -125,19 +100,8 @@ def demo_cmd(
     )
     figures = trajectory(trace.to_dict(), out / "trajectory", caption, label="CEDA")
     table = {"scenario": scenario, "episodes": episodes, "seed": seed, "summaries": summaries}
-    write_text_atomic(out / "demo.json", json.dumps(_clean(table), indent=2) + "\n")
+    write_text_atomic(out / "demo.json", json.dumps(json_clean(table), indent=2) + "\n")
     typer.echo(f"wrote {out / 'demo.json'} and {', '.join(str(f) for f in figures)}")
-
-
-def _clean(value: object) -> object:
-    """JSON-safe copy: NaN becomes null."""
-    if isinstance(value, float) and value != value:
-        return None
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_clean(v) for v in value]
-    return value
 
 
 def _make_policies(
@@ -206,7 +170,7 @@ def evaluate_cmd(
         cfg = build_env_config(scenario, set_)
         policies = _make_policies(names, cfg, execution, ablate)
     except CedaError as exc:
-        _fail(exc)
+        fail(exc)
     names = list(policies)
     results: dict[str, dict] = {}
     with Progress(transient=True) as progress:
@@ -243,7 +207,7 @@ def evaluate_cmd(
                 "seed": seed,
                 "results": results,
             }
-        write_text_atomic(json_out, json.dumps(_clean(payload), indent=1, allow_nan=False))
+        write_text_atomic(json_out, json.dumps(json_clean(payload), indent=1, allow_nan=False))
         typer.echo(f"wrote {json_out}")
 
 
@@ -279,7 +243,7 @@ def train_cmd(
         train_seeds(seeds, backend, preset, episodes, out, scenario, seed, set_, resume, quiet)
         return
     if backend != "local":
-        _fail(CedaError("--backend applies to multi-seed training (--seeds) only"))
+        fail(CedaError("--backend applies to multi-seed training (--seeds) only"))
     try:
         if resume:
             if preset is not None or scenario is not None or set_ or seed is not None:
@@ -303,14 +267,14 @@ def train_cmd(
                 extra.append(f"seed={seed}")
             cfg = load_preset(preset or "paper", scenario, extra)
     except CedaError as exc:
-        _fail(exc)
+        fail(exc)
     try:
         result = train(cfg, out, resume=resume, show_progress=not quiet)
     except KeyboardInterrupt:
         typer.echo(f"interrupted: checkpoint saved in {out}; continue with --resume")
         raise typer.Exit(130) from None
     except CedaError as exc:
-        _fail(exc)
+        fail(exc)
     c = result.counters
     typer.echo(
         f"done: {c.episodes_done} episodes, {c.env_steps} env steps, {c.updates} updates in "
@@ -331,7 +295,7 @@ def curves_cmd(
     try:
         path = plot_training(run, out or run / "curves.png", window)
     except CedaError as exc:
-        _fail(exc)
+        fail(exc)
     typer.echo(f"wrote {path}")
 
 
@@ -350,7 +314,7 @@ def bench_cmd(
     try:
         run_suite(quick=quick, json_path=json_out, sections=tuple(section or ()))
     except ValueError as exc:
-        _fail(exc)
+        fail(exc)
 
 
 def _register_modules() -> None:

@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from ceda.cli.common import ConfigOpt, ScenarioOpt, SetOpt, build_env_config, fail
+
 
 def register(app: typer.Typer) -> None:
     """Add this module's command(s) to the `ceda` app."""
@@ -21,17 +23,12 @@ def replay_cmd(
     policy: Annotated[
         str, typer.Option(help="Policy name or checkpoint path to record (no TRACE given).")
     ] = "smart_edf",
-    scenario: Annotated[str, typer.Option(help="Named scenario (SPEC §7).")] = "baseline",
+    scenario: ScenarioOpt = "baseline",
     seed: Annotated[
         int, typer.Option(min=0, help="Episode seed (episode 0 of `ceda evaluate --seed`).")
     ] = 0,
-    set_: Annotated[
-        list[str] | None,
-        typer.Option("--set", help="Override a config field, e.g. --set env.p_fail=0.6."),
-    ] = None,
-    config: Annotated[
-        Path | None, typer.Option("--config", help="YAML file with an 'env:' section.")
-    ] = None,
+    set_: SetOpt = None,
+    config: ConfigOpt = None,
     out: Annotated[Path, typer.Option(help="The HTML page to write.")] = Path("episode.html"),
     compare: Annotated[
         str | None,
@@ -66,7 +63,6 @@ def replay_cmd(
     patients by weight with timer rings, drones with battery bars and trails, deliveries,
     deaths; play/pause, speed, a step slider, keys (space, arrows) and live metrics.
     """
-    from ceda.cli.main import _fail, build_env_config
     from ceda.errors import CedaError
     from ceda.replay import Trace, record_episode
     from ceda.replay.html import write_html
@@ -89,7 +85,7 @@ def replay_cmd(
         if compare is not None:
             traces.append(record_episode(compare, cfg, main.seed, scenario=main.scenario))
     except CedaError as exc:
-        _fail(exc)
+        fail(exc)
 
     if save_trace is not None:
         main.save(save_trace)
@@ -119,4 +115,4 @@ def replay_cmd(
             take(out, screenshot, screenshot_step)
             typer.echo(f"wrote {screenshot}")
     except CedaError as exc:
-        _fail(exc)
+        fail(exc)

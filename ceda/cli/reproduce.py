@@ -14,16 +14,11 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from ceda.cli.common import fail
 from ceda.errors import CedaError
 
 if TYPE_CHECKING:
     from ceda.experiments.definitions import Options
-
-
-def _fail(exc: Exception, code: int = 2) -> None:
-    # one line, no traceback: what was wrong and what to do
-    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code)
 
 
 def parse_fleet(values: list[str] | None) -> dict[int, str]:
@@ -158,7 +153,7 @@ def reproduce_cmd(
         plan = build_plan(opts)
         runner = make_backend(backend, workers, address)
     except CedaError as exc:
-        _fail(exc)
+        fail(exc)
 
     progress = Progress(
         TextColumn("[bold]reproduce"),
@@ -200,9 +195,9 @@ def reproduce_cmd(
         typer.echo(f"interrupted: finished jobs are cached in {out / 'jobs'}; rerun to continue")
         raise typer.Exit(130) from None
     except JobsFailed as exc:
-        _fail(exc, 1)
+        fail(exc, 1)
     except CedaError as exc:
-        _fail(exc)
+        fail(exc)
     log = result.log
     typer.echo(
         f"done: {len(log.computed)} jobs computed, {len(log.cached)} from the cache, "
@@ -287,7 +282,7 @@ def train_seeds(
             )
         runner = make_backend(backend, min(len(specs), available_cpus()))
     except CedaError as exc:
-        _fail(exc)
+        fail(exc)
     progress = Progress(
         TextColumn("[bold]train"),
         BarColumn(),
@@ -322,5 +317,5 @@ def train_seeds(
     finally:
         runner.close()
     if failed:
-        _fail(CedaError(f"{len(failed)} of {len(specs)} seeds failed; first: {failed[0]}"), 1)
+        fail(CedaError(f"{len(failed)} of {len(specs)} seeds failed; first: {failed[0]}"), 1)
     typer.echo(f"done: {len(specs)} seeds trained into {out}/seed_*")
