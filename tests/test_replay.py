@@ -31,8 +31,11 @@ def edf_trace() -> Trace:
 
 @pytest.fixture(scope="module")
 def random_trace() -> Trace:
-    # random play blocks on obstacles and lands off-zone: the outcomes a good policy avoids
-    return record_episode("random", EnvConfig.scenario("high_network_stress"), 1)
+    # random play blocks on obstacles and lands off-zone: the outcomes a good policy avoids;
+    # started on the zones, some drone also lands (and then idles), which random play from
+    # the start cells almost never does
+    cfg = EnvConfig.scenario("high_network_stress", start_cells="zones")
+    return record_episode("random", cfg, 1)
 
 
 class Scripted:
