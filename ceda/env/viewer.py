@@ -2,14 +2,27 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
-from ceda.env.types import PatientStatus
+from ceda.config import EnvConfig
+from ceda.env.types import PatientStatus, WorldState
 
-if TYPE_CHECKING:
-    from ceda.env.core import VecDroneDeliveryEnv
+
+class World(Protocol):
+    """What the viewer draws: the batched world's config, state and landing zones.
+
+    ``VecDroneDeliveryEnv`` satisfies it; typing against this instead of the env class
+    keeps the viewer below the core (the core imports the viewer for ``render``).
+    """
+
+    cfg: EnvConfig
+    state: WorldState
+    zones: np.ndarray  # int64[N, 2], (x, y)
+    num_drones: int
+    num_patients: int
+
 
 CELL_PX = 10
 COLORS = {
@@ -28,14 +41,14 @@ COLORS = {
 DRONE_COLORS = [(200, 20, 60), (20, 60, 200), (20, 150, 60), (150, 60, 160), (200, 120, 0)]
 
 
-def _grids(env: VecDroneDeliveryEnv, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _grids(env: World, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     p, h, w = env.cfg.view_radius, env.cfg.height, env.cfg.width
     s = env.state
     crop = (slice(p, p + h), slice(p, p + w))
     return s.obstacles[b][crop], s.wind[b][crop], s.signal[b][crop]
 
 
-def render_rgb(env: VecDroneDeliveryEnv, b: int = 0, cell_px: int = CELL_PX) -> np.ndarray:
+def render_rgb(env: World, b: int = 0, cell_px: int = CELL_PX) -> np.ndarray:
     """Grid, obstacles, hazards, landing zones, patients by class and drones."""
     obstacles, wind, signal = _grids(env, b)
     h, w = obstacles.shape
@@ -67,7 +80,7 @@ def render_rgb(env: VecDroneDeliveryEnv, b: int = 0, cell_px: int = CELL_PX) -> 
     return np.ascontiguousarray(big[::-1])  # row 0 of the image is the north edge
 
 
-def render_ansi(env: VecDroneDeliveryEnv, b: int = 0) -> str:
+def render_ansi(env: World, b: int = 0) -> str:
     """Text map, north up: ``#`` obstacle, ``~`` wind, ``:`` low signal, ``*`` both,
     ``Z`` landing zone, ``1``–``3`` patient by weight, ``d`` delivered, drones ``A``, ``B``…
     (lower case once landed)."""
