@@ -1,5 +1,7 @@
 """Run a plan's jobs with a cache on disk, then write the report.
 
+The pipeline imports the report (``ceda.experiments.report``), never the other way round.
+
 Each finished job is written at once (atomically) to ``DIR/jobs/<key>.json`` with the
 digest of its spec; a rerun loads every file whose digest still matches and computes the
 rest, so an interrupted ``ceda reproduce`` resumes where it stopped. Jobs with identical
@@ -28,6 +30,7 @@ from ceda.experiments.definitions import (
     trajectory_job,
 )
 from ceda.experiments.jobs import plain
+from ceda.experiments.report import records_of, write_report
 
 JOB_FORMAT = "ceda-reproduce-job"
 JOB_VERSION = 1
@@ -174,16 +177,6 @@ class Outcome:
     backend: str
 
 
-def records_of(plan_jobs: Sequence[Job], results: dict[str, dict[str, Any]]) -> dict:
-    """Per (experiment, scenario, policy label): the records of its chunks in seed order."""
-    out: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
-    for job in sorted(plan_jobs, key=lambda j: (j.group, j.seeds)):
-        res = results.get(job.key)
-        if res is not None and "records" in res:
-            out[job.group].extend(res["records"])
-    return dict(out)
-
-
 def reproduce(
     opts: Options,
     backend_factory: Callable[[], Any],
@@ -234,8 +227,6 @@ def reproduce(
             f"{len(log.failed)} job(s) failed (listed in {cache / 'last_run.json'}); "
             f"first: {first[0]}: {first[1]}"
         )
-    from ceda.experiments.report import write_report
-
     files = write_report(plan, results, traj, log, out, backend=describe, command=command)
     log.wall_s = time.perf_counter() - t0
     write_text_atomic(cache / "last_run.json", json.dumps(log.to_dict(), indent=1))
