@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 from ceda.experiments import figures
-from ceda.experiments.definitions import (
-    ABLATIONS,
-    REFERENCE_SCENARIO,
-)
+from ceda.experiments.definitions import ABLATIONS, REFERENCE_SCENARIO
 from ceda.experiments.report.common import (
     Report,
     cell,

@@ -16,11 +16,7 @@ from typing import Any
 import numpy as np
 
 from ceda.config import write_text_atomic
-from ceda.experiments.definitions import (
-    BASELINE_POLICIES,
-    Job,
-    Plan,
-)
+from ceda.experiments.definitions import BASELINE_POLICIES, Job, Plan
 from ceda.experiments.stats import summarize
 
 Summary = dict[str, dict[str, float]]

@@ -3,12 +3,7 @@
 from __future__ import annotations
 
 from ceda.experiments import figures
-from ceda.experiments.definitions import (
-    FLEET_POLICIES,
-    FLEET_SCENARIOS,
-    FLEET_SIZES,
-    fleet_label,
-)
+from ceda.experiments.definitions import FLEET_POLICIES, FLEET_SCENARIOS, FLEET_SIZES, fleet_label
 from ceda.experiments.report.common import (
     Report,
     cell,

@@ -6,10 +6,7 @@ import math
 from collections.abc import Mapping, Sequence
 
 from ceda.config import PAPER_SCENARIOS
-from ceda.experiments.definitions import (
-    STRESS_LOADS,
-    STRESS_P_FAIL,
-)
+from ceda.experiments.definitions import STRESS_LOADS, STRESS_P_FAIL
 from ceda.experiments.report.common import (
     PAPER,
     Report,

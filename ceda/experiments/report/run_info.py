@@ -6,10 +6,7 @@ import platform
 import time
 from typing import Any
 
-from ceda.experiments.report.common import (
-    Report,
-    md_table,
-)
+from ceda.experiments.report.common import Report, md_table
 
 
 def section_setup(rep: Report, log: Any, backend: str, command: str) -> None:

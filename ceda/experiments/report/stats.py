@@ -17,12 +17,7 @@ from ceda.experiments.report.common import (
     md_table,
     write_csv,
 )
-from ceda.experiments.stats_tests import (
-    class_unserved_rates,
-    holm,
-    kruskal_test,
-    mann_whitney,
-)
+from ceda.experiments.stats_tests import class_unserved_rates, holm, kruskal_test, mann_whitney
 
 
 def section_stats(rep: Report) -> None:

@@ -3,12 +3,7 @@
 from __future__ import annotations
 
 from ceda.experiments import figures
-from ceda.experiments.definitions import (
-    STRESS_LOADS,
-    STRESS_P_FAIL,
-    stress_label,
-    stress_policies,
-)
+from ceda.experiments.definitions import STRESS_LOADS, STRESS_P_FAIL, stress_label, stress_policies
 from ceda.experiments.report.common import (
     Report,
     cell,

@@ -8,17 +8,8 @@ from typing import Any
 import numpy as np
 
 from ceda.experiments import figures
-from ceda.experiments.definitions import (
-    REFERENCE_SCENARIO,
-)
-from ceda.experiments.report.common import (
-    LAST_TRAINING,
-    PAPER,
-    Report,
-    fmt,
-    md_table,
-    write_csv,
-)
+from ceda.experiments.definitions import REFERENCE_SCENARIO
+from ceda.experiments.report.common import LAST_TRAINING, PAPER, Report, fmt, md_table, write_csv
 
 
 def section_training(rep: Report) -> None:

@@ -6,16 +6,8 @@ from collections.abc import Mapping
 from typing import Any
 
 from ceda.experiments import figures
-from ceda.experiments.definitions import (
-    REFERENCE_SCENARIO,
-    Job,
-)
-from ceda.experiments.report.common import (
-    Report,
-    fmt,
-    md_table,
-    write_csv,
-)
+from ceda.experiments.definitions import REFERENCE_SCENARIO, Job
+from ceda.experiments.report.common import Report, fmt, md_table, write_csv
 
 
 def section_trajectory(rep: Report, traj: Job | None, results: Mapping[str, Any]) -> None:

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 from ceda.experiments import figures
-from ceda.experiments.definitions import (
-    REFERENCE_SCENARIO,
-)
+from ceda.experiments.definitions import REFERENCE_SCENARIO
 from ceda.experiments.report.common import (
     LAST_TRAINING,
     Report,

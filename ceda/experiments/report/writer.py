@@ -7,18 +7,10 @@ from pathlib import Path
 from typing import Any
 
 from ceda.config import write_text_atomic
-from ceda.experiments.definitions import (
-    Job,
-    Plan,
-)
+from ceda.experiments.definitions import Job, Plan
 from ceda.experiments.report.ablation import section_ablation
 from ceda.experiments.report.baselines import section_baselines
-from ceda.experiments.report.common import (
-    Report,
-    flat_record,
-    records_of,
-    write_csv,
-)
+from ceda.experiments.report.common import Report, flat_record, records_of, write_csv
 from ceda.experiments.report.fleet import section_fleet
 from ceda.experiments.report.paper import section_paper
 from ceda.experiments.report.run_info import section_setup
