@@ -31,6 +31,9 @@ T = TypeVar("T")
 Range = tuple[float, float]
 
 
+SPAWN_LAYOUTS = ("uniform", "clusters")
+
+
 def _check_range(name: str, value: float, low: float, high: float) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{name} = {value!r} must be a number in [{low}, {high}]")
@@ -106,6 +109,12 @@ class EnvConfig:
     num_patients: int = 8  # M, the roster size
     n_init: int = 4
     spawn_interval: int = 75
+    # where roster patients appear: "uniform" over the free cells (SPEC §1), or "clusters"
+    # around ``num_clusters`` incident sites drawn per episode, each patient within
+    # ``cluster_radius`` cells (Chebyshev) of its site (beyond the paper; the hard suite)
+    spawn_layout: Literal["uniform", "clusters"] = "uniform"
+    num_clusters: int = 3
+    cluster_radius: int = 4
     t_max: int = 250
     triage_probs: tuple[float, float, float] = (1 / 3, 1 / 3, 1 / 3)
     decay_a: tuple[Range, Range, Range] = ((0.02, 0.05), (0.05, 0.10), (0.10, 0.20))
@@ -155,6 +164,13 @@ class EnvConfig:
         _check_int("env.horizon", self.horizon, 1, 10**7)
         _check_int("env.spawn_interval", self.spawn_interval, 1, 10**7)
         _check_int("env.t_max", self.t_max, 1, 10**7)
+        if self.spawn_layout not in SPAWN_LAYOUTS:
+            raise ConfigError(
+                f"env.spawn_layout = {self.spawn_layout!r} is not allowed: "
+                f"choose one of {', '.join(map(repr, SPAWN_LAYOUTS))}"
+            )
+        _check_int("env.num_clusters", self.num_clusters, 1, 64)
+        _check_int("env.cluster_radius", self.cluster_radius, 0, max(self.width, self.height))
         if len(self.triage_probs) != 3:
             raise ConfigError(f"env.triage_probs = {self.triage_probs!r} must have 3 entries")
         for i, p in enumerate(self.triage_probs):

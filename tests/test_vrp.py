@@ -238,15 +238,16 @@ def test_every_solve_is_timed_and_given_the_time_limit(monkeypatch):
         return solve(problem, settings)
 
     monkeypatch.setattr(vrp_module, "solve", spy)
-    policy = make_policy("oracle", time_limit_ms=20)
+    policy = make_policy("oracle_ortools", time_limit_ms=20)
     records = run_episodes(policy, EnvConfig(horizon=60), episodes=1)
-    assert records[0]["steps"] == 60
+    steps = records[0]["steps"]  # the drones fly home from their start cells and land
+    assert 50 <= steps <= 60
     stats = policy.stats()
     assert stats["solves"] == len(policy.solve_times) == len(seen) > 0
     assert all(s.parameters().time_limit.ToMilliseconds() == 20 for s in seen)
     assert all(t > 0 for t in policy.solve_times)
     assert stats["solve_ms_max"] >= stats["solve_ms_mean"] > 0
-    assert stats["decisions"] == 60 and stats["failed"] == 0
+    assert stats["decisions"] == steps and stats["failed"] == 0
 
 
 # ---------------------------------------------------------------------- whole episodes

@@ -84,15 +84,19 @@ def draw_roster(cfg: EnvConfig, obstacles: np.ndarray, rng: np.random.Generator)
     """Draw one episode's whole roster (SPEC §1, decided there).
 
     Cells are distinct free cells that are not landing zones or start cells, so no two
-    roster patients can ever share a cell, whatever the policy does.
+    roster patients can ever share a cell, whatever the policy does. ``spawn_layout``
+    ``uniform`` draws them uniformly (SPEC §1); ``clusters`` around incident sites
+    (:func:`cluster_cells`).
     """
     m = cfg.num_patients
     w = obstacles.shape[1]
     allowed = ~obstacles.copy()
     for x, y in cfg.zones + cfg.starts:
         allowed[y, x] = False
-    candidates = np.flatnonzero(allowed)
-    flat = rng.choice(candidates, size=m, replace=False)
+    if cfg.spawn_layout == "clusters":
+        flat = cluster_cells(allowed, m, cfg.num_clusters, cfg.cluster_radius, rng)
+    else:  # the draw of SPEC §1, unchanged: the same cells for the same seed
+        flat = rng.choice(np.flatnonzero(allowed), size=m, replace=False)
     ys, xs = np.divmod(flat, w)
     idx = np.arange(m)
     spawn = np.where(idx < cfg.n_init, 0, (idx - cfg.n_init + 1) * cfg.spawn_interval)
@@ -118,6 +122,41 @@ def draw_roster(cfg: EnvConfig, obstacles: np.ndarray, rng: np.random.Generator)
         "theta_serious": th_s,
         "theta_critical": th_c,
     }
+
+
+def cluster_cells(
+    allowed: np.ndarray, m: int, sites: int, radius: int, rng: np.random.Generator
+) -> np.ndarray:
+    """``m`` distinct flat cells of ``allowed`` (``bool[H, W]``) around incident sites.
+
+    ``sites`` site cells are drawn uniformly from the allowed cells (distinct while there
+    are enough); each patient picks a site uniformly and a cell uniformly among the allowed
+    cells still free within Chebyshev distance ``radius`` of it. When a site's square is
+    full, the patient takes the nearest free allowed cell (Manhattan distance, then cell
+    index), so a roster always exists whatever the map.
+    """
+    h, w = allowed.shape
+    free = allowed.reshape(-1).copy()
+    cells = np.flatnonzero(free)
+    if len(cells) < m:
+        raise ConfigError(
+            f"env.num_patients = {m} exceeds the {len(cells)} cells patients may use"
+        )
+    centre = rng.choice(cells, size=sites, replace=sites > len(cells))
+    cy, cx = np.divmod(centre, w)
+    ys, xs = np.divmod(np.arange(h * w), w)
+    out = np.empty(m, dtype=np.int64)
+    for i, k in enumerate(rng.integers(0, sites, size=m)):
+        near = np.maximum(np.abs(ys - cy[k]), np.abs(xs - cx[k])) <= radius
+        pool = np.flatnonzero(free & near)
+        if pool.size:
+            cell = int(pool[rng.integers(pool.size)])
+        else:
+            dist = np.abs(ys - cy[k]) + np.abs(xs - cx[k])
+            cell = int(np.argmin(np.where(free, dist, h * w + w)))
+        out[i] = cell
+        free[cell] = False
+    return out
 
 
 class RouteTable:

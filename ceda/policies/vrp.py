@@ -1,20 +1,23 @@
-"""Rolling-horizon routing planners: ``vrp`` (what the drones can see) and ``oracle`` (the
-whole roster, a practical ceiling).
+"""Rolling-horizon routing planners: ``vrp`` (OR-Tools) and ``pyvrp`` (PyVRP) on what the
+drones can see, and ``oracle`` (the whole roster on PyVRP: an upper reference).
 
 Per world, a plan is a route per airborne drone: the patients it serves in order, then its
-own landing zone. The plan is re-solved every ``replan_every`` steps and at every event (a
-spawn, delivery or expiry, a drone turning home or landing) as a vehicle routing problem
-with time windows (:mod:`ceda.planning.routing`): nodes are each drone's cell (start), the
-patients and each drone's landing zone (end); travel times and battery use come from the
-hazard-aware expected-step and expected-energy fields, so routes avoid walls and price
-hazards; a patient's window closes when its timer would run out; dropping a patient costs
-its current weight; a route must end at the landing zone within the battery (the way home
-counted ``safety`` × expected + ``margin``, as the schedulers' battery rule) and before the
-horizon.
+own landing zone. The plan is re-solved every ``replan_every`` steps, when the hazards move
+and at every event (a spawn, delivery or expiry, a drone turning home or landing) as a
+vehicle routing problem with time windows (:mod:`ceda.planning.routing`, solved by
+OR-Tools there or by PyVRP in :mod:`ceda.planning.hgs`): nodes are each drone's cell
+(start), the patients and each drone's landing zone (end); travel times and battery use
+come from the hazard-aware expected-step and expected-energy fields, so routes avoid walls
+and price hazards; a patient's window closes when its timer would run out; dropping a
+patient costs its current weight (the oracle: the weight it will have at expiry); a route
+must end at the landing zone within the battery (the way home counted ``safety`` ×
+expected + ``margin``, as the schedulers' battery rule) and before the horizon.
 
-``vrp`` reads only active patients (and, from the public configuration, how many are still
-to come, not where or when). ``oracle`` also reads the pending roster: a future patient is
-a node whose window opens at its spawn step, so a drone may fly there early and hover.
+``vrp`` and ``pyvrp`` read only active patients (and, from the public configuration, how
+many are still to come, not where or when). ``oracle`` also reads the pending roster
+(spawn steps, cells, triage, survival parameters): a future patient is a node whose window
+opens at its spawn step, so a drone may fly there early and hover. It plays the same world
+under the same rules; the roster is all it knows that the others do not.
 
 Between solves each drone flies to the first patient of its route still to serve with the
 schedulers' machinery (hazard-aware first moves, give-way, hovering, battery rule). A drone
@@ -32,22 +35,34 @@ import numpy as np
 from ceda.env.types import Action, PatientStatus
 from ceda.errors import CedaError
 from ceda.planning.grid import UNREACHABLE
-from ceda.planning.routing import TIME_SCALE, RoutingProblem, SolverSettings, solve
+from ceda.planning.hgs import HGSSettings, solve_hgs
+from ceda.planning.routing import TIME_SCALE, RoutingProblem, RoutingResult, SolverSettings, solve
 from ceda.policies.base import register
 from ceda.policies.schedulers import MARGIN, SAFETY, FieldCache, drive, home_costs, must_return
 
 if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
 
+SOLVERS = ("ortools", "pyvrp")
+PRIZES = ("current", "expiry")
+
 
 class RollingHorizonVRP:
     """Re-solves a VRP with time windows, priority drop penalties and a battery budget.
 
-    ``replan_every``: steps between scheduled re-solves (events re-solve at once);
-    ``search`` / ``time_limit_ms``: the solver budget (:class:`SolverSettings`; the default
-    ``"descent"`` is deterministic, the limit only a guard); ``lateness``: cost per step of
-    delay per unit of weight (serves heavy patients early); ``safety`` / ``margin``: the
-    battery rule of the schedulers; ``clairvoyant``: read the pending roster (``oracle``).
+    ``replan_every``: steps between scheduled re-solves (events and hazard moves re-solve
+    at once); ``search`` / ``time_limit_ms``: the OR-Tools budget (:class:`SolverSettings`;
+    the default ``"descent"`` is deterministic, the limit only a guard); ``lateness``: cost
+    per step of delay per unit of weight (serves heavy patients early; OR-Tools only);
+    ``safety`` / ``margin``: the battery rule of the schedulers; ``clairvoyant``: read the
+    pending roster (``oracle``); ``solver``: ``"ortools"`` or ``"pyvrp"``
+    (:mod:`ceda.planning.hgs`, budget ``hgs``); ``prize``: what dropping a patient costs,
+    ``"current"`` (its weight now) or ``"expiry"`` (the weight it will have when its timer
+    runs out or the episode ends, from its survival parameters: what η loses if nobody
+    serves it).
+
+    A solve that fails (an exception, no solution) or times out keeps the previous plan
+    and is counted (``stats()``: ``failed``, ``timeouts``, ``fallbacks``); never a crash.
     """
 
     def __init__(
@@ -59,17 +74,28 @@ class RollingHorizonVRP:
         lateness: float = 1.0,
         safety: float = SAFETY,
         margin: float = MARGIN,
+        solver: str = "ortools",
+        hgs: HGSSettings | None = None,
+        prize: str = "current",
+        name: str | None = None,
     ) -> None:
         if isinstance(replan_every, bool) or not isinstance(replan_every, int) or replan_every < 1:
             raise CedaError(f"replan_every = {replan_every!r} must be an integer >= 1")
-        for name, value, low in (("lateness", lateness, 0.0), ("margin", margin, 0.0)):
+        for field, value, low in (("lateness", lateness, 0.0), ("margin", margin, 0.0)):
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value < low:
-                raise CedaError(f"{name} = {value!r} must be a finite number >= {low}")
+                raise CedaError(f"{field} = {value!r} must be a finite number >= {low}")
         if not isinstance(safety, (int, float)) or not math.isfinite(safety) or safety < 1.0:
             raise CedaError(f"safety = {safety!r} must be a finite number >= 1")
+        if solver not in SOLVERS:
+            raise CedaError(f"solver = {solver!r} is unknown: choose one of {', '.join(SOLVERS)}")
+        if prize not in PRIZES:
+            raise CedaError(f"prize = {prize!r} is unknown: choose one of {', '.join(PRIZES)}")
         self.settings = SolverSettings(search=search, time_limit_ms=time_limit_ms)
+        self.hgs = hgs or HGSSettings()
+        self.solver = solver
+        self.prize = prize
         self.clairvoyant = clairvoyant
-        self.name = "oracle" if clairvoyant else "vrp"
+        self.name = name or ("oracle" if clairvoyant else "vrp")
         self.replan_every = replan_every
         self.lateness = float(lateness)
         self.safety = float(safety)
@@ -77,13 +103,16 @@ class RollingHorizonVRP:
         self.solve_times: list[float] = []  # seconds, one per solver call
         self.plan_times: list[float] = []  # seconds, one per re-plan (fields, model, solve)
         self.decisions = 0  # world-steps with an airborne drone
-        self.failed = 0  # solves that found no solution (the drones then wait)
-        self.limit_hits = 0  # solves stopped by the time limit (then timing-dependent)
+        self.failed = 0  # solves that raised or found no solution (the plan was kept)
+        self.timeouts = 0  # PyVRP solves stopped by the time guard (the plan was kept)
+        self.fallbacks = 0  # re-plans that kept the previous plan (failed + timeouts)
+        self.limit_hits = 0  # OR-Tools solves stopped by the time limit (timing-dependent)
         self._fields = FieldCache()
         # per world: the hazard map's steps field and the wait cells computed under it
         self._waits: dict[int, tuple[Any, dict[int, int]]] = {}
         self._routes: list[list[list[int]]] = []  # per world, per drone: roster indices
         self._stamp: list[bytes | None] = []
+        self._hazards: list[Any] = []  # per world: the steps field the last plan used
         self._solved_at = np.zeros(0, dtype=np.int64)
         self._returning = np.zeros((0, 0), dtype=bool)
 
@@ -95,11 +124,12 @@ class RollingHorizonVRP:
             self._returning = np.zeros((b, n), dtype=bool)
             self._routes = [[[] for _ in range(n)] for _ in range(b)]
             self._stamp = [None] * b
+            self._hazards = [None] * b
             self._solved_at = np.zeros(b, dtype=np.int64)
             self._fields.forget()
             self._waits.clear()
             self.solve_times, self.plan_times = [], []
-            self.decisions = self.failed = self.limit_hits = 0
+            self.decisions = self.failed = self.limit_hits = self.timeouts = self.fallbacks = 0
             return
         self._fields.forget(worlds)
         for w in np.asarray(worlds).reshape(-1):
@@ -108,6 +138,7 @@ class RollingHorizonVRP:
             self._returning[w] = False
             self._routes[w] = [[] for _ in range(n)]
             self._stamp[w] = None
+            self._hazards[w] = None
 
     def act(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
         s, cfg = env.state, env.cfg
@@ -129,9 +160,15 @@ class RollingHorizonVRP:
                 env, e, home_steps, home_energy, self.safety, self.margin
             )
             stamp = s.status[e].tobytes() + self._returning[e].tobytes() + s.landed[e].tobytes()
-            if stamp != self._stamp[e] or s.t[e] - self._solved_at[e] >= self.replan_every:
+            # re-plan at every event, when the hazards move, and every replan_every steps
+            if (
+                stamp != self._stamp[e]
+                or steps_f is not self._hazards[e]
+                or s.t[e] - self._solved_at[e] >= self.replan_every
+            ):
                 self._plan(env, e, steps_f, energy_f, here, zone_cells)
                 self._stamp[e] = stamp
+                self._hazards[e] = steps_f
                 self._solved_at[e] = s.t[e]
             actions[e] = self._execute(env, e, steps_f, here, zone_cells, airborne)
         return actions
@@ -149,11 +186,15 @@ class RollingHorizonVRP:
             return float(f(x)) * 1000.0 if x.size else 0.0
 
         return {
+            "solver": self.solver,
             "solves": int(solves.size),
             "failed": self.failed,
+            "timeouts": self.timeouts,
+            "fallbacks": self.fallbacks,
             "limit_hits": self.limit_hits,
             "decisions": self.decisions,
             "solve_ms_mean": ms(solves, np.mean),
+            "solve_ms_p95": ms(solves, lambda x: np.percentile(x, 95)),
             "solve_ms_max": ms(solves, np.max),
             "plan_ms_mean": ms(plans, np.mean),
             "plan_ms_max": ms(plans, np.max),
@@ -185,13 +226,62 @@ class RollingHorizonVRP:
         zone_cells: np.ndarray,
     ) -> None:
         t0 = time.perf_counter()
-        s, cfg = env.state, env.cfg
-        n = env.num_drones
-        self._routes[e] = [[] for _ in range(n)]
+        s, n = env.state, env.num_drones
         vehicles = np.flatnonzero(~s.landed[e] & ~self._returning[e])
         patients = self._candidates(env, e)
+        previous = self._routes[e]
+        self._routes[e] = [[] for _ in range(n)]
         if vehicles.size == 0 or patients.size == 0:
             return
+        problem = self._problem(env, e, steps_f, energy_f, here, zone_cells, vehicles, patients)
+        try:
+            result = self._solve(problem, vehicles, patients, previous)
+        except Exception:  # a solver bug must not end an evaluation: keep the plan
+            result = None
+        if result is None or not result.found:
+            self.fallbacks += 1
+            if result is not None and result.status == "timeout":
+                self.timeouts += 1
+            else:
+                self.failed += 1
+            self._routes[e] = previous
+            self.plan_times.append(time.perf_counter() - t0)
+            return
+        if result.solve_s > 0:
+            self.solve_times.append(result.solve_s)
+        self.limit_hits += result.hit_limit
+        for k, d in enumerate(vehicles):
+            self._routes[e][d] = [int(patients[j]) for j in result.routes[k]]
+        self.plan_times.append(time.perf_counter() - t0)
+
+    def _solve(
+        self,
+        problem: RoutingProblem,
+        vehicles: np.ndarray,
+        patients: np.ndarray,
+        previous: list[list[int]],
+    ) -> RoutingResult:
+        if self.solver == "ortools":
+            return solve(problem, self.settings)
+        # warm start: each drone's previous route, in this problem's patient numbering
+        local = {int(p): j for j, p in enumerate(patients)}
+        warm = [[local[p] for p in previous[d] if p in local] for d in vehicles]
+        return solve_hgs(problem, self.hgs, warm)
+
+    def _problem(
+        self,
+        env: VecDroneDeliveryEnv,
+        e: int,
+        steps_f: Any,
+        energy_f: Any,
+        here: np.ndarray,
+        zone_cells: np.ndarray,
+        vehicles: np.ndarray,
+        patients: np.ndarray,
+    ) -> RoutingProblem:
+        """The routing snapshot of world e: airborne, not returning ``vehicles`` and the
+        candidate ``patients`` (roster indices)."""
+        s, cfg = env.state, env.cfg
         w = cfg.width
         cells = s.roster.cell[e, patients]
         pcells = cells[:, 1] * w + cells[:, 0]
@@ -214,25 +304,18 @@ class RollingHorizonVRP:
         open_ = np.where(pending, spawn - t + 1, 0).astype(np.float64)
         close = np.where(pending, spawn - t + cfg.t_max, s.timer[e, patients]).astype(np.float64)
         weight = s.weight[e, patients].astype(np.float64)
-        problem = RoutingProblem(
+        penalty = expiry_weight(env, e, patients) if self.prize == "expiry" else weight
+        return RoutingProblem(
             travel=travel,
             energy=energy,
             capacity=s.battery[e, vehicles] - self.margin,
             end_by=np.full(v, cfg.horizon - t - 2 - 1.0 / TIME_SCALE),  # strictly before
             open=open_,
             close=close,
-            penalty=weight,
+            penalty=penalty,
             lateness=weight * self.lateness,
             drain_per_step=cfg.drain_base,
         )
-        result = solve(problem, self.settings)
-        if result.solve_s > 0:
-            self.solve_times.append(result.solve_s)
-        self.failed += not result.found
-        self.limit_hits += result.hit_limit
-        for k, d in enumerate(vehicles):
-            self._routes[e][d] = [int(patients[j]) for j in result.routes[k]]
-        self.plan_times.append(time.perf_counter() - t0)
 
     # ------------------------------------------------------------------ execution
 
@@ -290,6 +373,23 @@ class RollingHorizonVRP:
         )
 
 
+def expiry_weight(env: VecDroneDeliveryEnv, e: int, patients: np.ndarray) -> np.ndarray:
+    """The weight each roster patient of world e will have if nobody serves it: its
+    weight at the last step it is alive (the timer runs out) or at the horizon, from its
+    survival curve and thresholds (SPEC §1: weights only escalate). What η loses when the
+    patient goes unserved."""
+    s, cfg = env.state, env.cfg
+    r = s.roster
+    spawn = r.spawn_step[e, patients]
+    elapsed = np.minimum(cfg.t_max - 1, cfg.horizon - spawn).astype(np.float64)
+    x = np.clip(r.decay_a[e, patients] * elapsed - r.decay_b[e, patients], -700, 700)
+    surv = 1.0 / (1.0 + np.exp(x))
+    crit, ser = r.theta_critical[e, patients], r.theta_serious[e, patients]
+    level = np.where(surv < crit, 3, np.where(surv < ser, 2, 1))
+    now = np.where(s.status[e, patients] == PatientStatus.PENDING, r.triage[e, patients], 0)
+    return np.maximum.reduce([level, now, s.weight[e, patients]]).astype(np.float64)
+
+
 def _hazard_cells(env: VecDroneDeliveryEnv, e: int) -> np.ndarray:
     """bool per flat cell of world e (plus the blocked sentinel, True): wind or low signal."""
     s, cfg = env.state, env.cfg
@@ -317,6 +417,20 @@ def _vrp(**kwargs: Any) -> RollingHorizonVRP:
     return RollingHorizonVRP(clairvoyant=False, **kwargs)
 
 
+@register("pyvrp")
+def _pyvrp(**kwargs: Any) -> RollingHorizonVRP:
+    return RollingHorizonVRP(clairvoyant=False, solver="pyvrp", name="pyvrp", **kwargs)
+
+
 @register("oracle")
 def _oracle(**kwargs: Any) -> RollingHorizonVRP:
-    return RollingHorizonVRP(clairvoyant=True, **kwargs)
+    """The clairvoyant upper reference: the whole roster, on PyVRP, dropping a patient
+    costs the weight it will have at expiry."""
+    kwargs = {"solver": "pyvrp", "prize": "expiry", **kwargs}
+    return RollingHorizonVRP(clairvoyant=True, name="oracle", **kwargs)
+
+
+@register("oracle_ortools")
+def _oracle_ortools(**kwargs: Any) -> RollingHorizonVRP:
+    """The earlier oracle (OR-Tools, current weights), kept to measure the rebuild."""
+    return RollingHorizonVRP(clairvoyant=True, name="oracle_ortools", **kwargs)
