@@ -1,0 +1,300 @@
+"""The house rules, read from the source (issue 17): no import circle among ``ceda`` modules,
+and no function longer than :data:`MAX_LINES` except the allowlist below.
+
+What counts as an import: every ``import`` / ``from ... import`` statement anywhere in a
+file — module level, inside functions and methods, and under ``if TYPE_CHECKING:`` (a
+type-only import is still a dependency of the design, and the core ↔ viewer circle was one).
+Relative imports are resolved. ``from pkg import name`` is an edge to the submodule
+``pkg.name`` when that module exists, else to ``pkg`` itself. Importing ``a.b.c`` also runs
+``a/__init__.py`` and ``a/b/__init__.py``; those implicit parent-package edges are not
+counted (a package's ``__init__`` re-exporting its own modules is not a circle).
+Dynamic imports (``importlib``) are not seen; ``ceda/`` has none.
+
+A function's length is its ``def`` line through its last line (decorators excluded,
+docstring and comments included); nested functions and methods are measured on their own
+and also count inside the function that holds them.
+"""
+
+from __future__ import annotations
+
+import ast
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "ceda"
+MAX_LINES = 100
+
+# Functions longer than MAX_LINES that may stay, by qualified name, with why. Two kinds:
+# - "declarative": long because of a declarative table; a CLI command's option list is its
+#   signature, so the signature is exempt but the body (docstring on) must fit MAX_LINES.
+# - "pending": another engineer still has to split it (or it is kept on purpose, noted).
+# An entry whose function has become short, or no longer exists, fails the test: delete
+# the entry, so this list only shrinks.
+ALLOWED: dict[str, tuple[str, str]] = {
+    "ceda.cli.replay.replay_cmd": ("declarative", "`ceda replay`: its option list"),
+    "ceda.cli.reproduce.reproduce_cmd": ("declarative", "`ceda reproduce`: its option list"),
+    "ceda.agents.train.train": (
+        "pending",
+        "the training loop; split into named phases once the learning issues settle the "
+        "trainer's shape (issue 17), bit-identical against a recorded run",
+    ),
+    "ceda.cli.fly.register": (
+        "pending",
+        "holds fly_cmd (below); the flight CLI is being rewritten with the flight code",
+    ),
+    "ceda.cli.fly.register.fly_cmd": (
+        "pending",
+        "`ceda fly`: option list plus a 130-line body; being rewritten with the flight code",
+    ),
+    "ceda.flight.sitl.TestVehicle._send": (
+        "pending",
+        "flight code, being rewritten by the flight work",
+    ),
+    "ceda.env.core.VecDroneDeliveryEnv.step": (
+        "pending",
+        "kept as one hot path (SPEC §2's order top to bottom) by the lead's decision on "
+        "issue 17; split only with benchmarks/bench_env.py before/after, same process, "
+        "interleaved, recorded in docs/performance.md",
+    ),
+}
+
+
+# --------------------------------------------------------------------------- the source
+
+
+def module_files(package: Path) -> dict[str, Path]:
+    """Dotted module name -> file, for every ``.py`` under ``package``."""
+    out = {}
+    for path in sorted(package.rglob("*.py")):
+        parts = list(path.relative_to(package.parent).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        out[".".join(parts)] = path
+    return out
+
+
+def import_graph(package: Path) -> dict[str, set[str]]:
+    """Module -> the modules of ``package`` it imports (see the module docstring)."""
+    files = module_files(package)
+    graph: dict[str, set[str]] = {}
+    for name, path in files.items():
+        here = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        edges: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                edges.update(a.name for a in node.names if a.name in files)
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = here.split(".")[: len(here.split(".")) - node.level + 1]
+                    base = ".".join([*up, *([node.module] if node.module else [])])
+                for alias in node.names:
+                    sub = f"{base}.{alias.name}"
+                    if sub in files:
+                        edges.add(sub)
+                    elif base in files:
+                        edges.add(base)
+        edges.discard(name)
+        graph[name] = edges
+    return graph
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    cycles: list[list[str]] = []
+    for root in sorted(graph):
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            node, children = work[-1]
+            child = next(children, None)
+            if child is not None:
+                if child not in index:
+                    index[child] = low[child] = len(index)
+                    stack.append(child)
+                    on_stack.add(child)
+                    work.append((child, iter(sorted(graph[child]))))
+                elif child in on_stack:
+                    low[node] = min(low[node], index[child])
+                continue
+            work.pop()
+            if work:
+                parent = work[-1][0]
+                low[parent] = min(low[parent], low[node])
+            if low[node] == index[node]:
+                comp = []
+                while True:
+                    top = stack.pop()
+                    on_stack.discard(top)
+                    comp.append(top)
+                    if top == node:
+                        break
+                if len(comp) > 1:
+                    cycles.append(sorted(comp))
+    return cycles
+
+
+@dataclass(frozen=True)
+class Function:
+    name: str  # module.Class.method, module.outer.inner
+    path: Path
+    line: int
+    length: int  # def line .. last line
+    body: int  # first body line (docstring) .. last line: the length without the signature
+
+
+def functions(package: Path) -> list[Function]:
+    out: list[Function] = []
+
+    def visit(node: ast.AST, prefix: str, path: Path) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                name = f"{prefix}.{child.name}"
+                end = child.end_lineno or child.lineno
+                out.append(
+                    Function(
+                        name,
+                        path,
+                        child.lineno,
+                        end - child.lineno + 1,
+                        end - child.body[0].lineno + 1,
+                    )
+                )
+                visit(child, name, path)
+            elif isinstance(child, ast.ClassDef):
+                visit(child, f"{prefix}.{child.name}", path)
+            else:
+                visit(child, prefix, path)
+
+    for module, path in module_files(package).items():
+        visit(ast.parse(path.read_text(), str(path)), module, path)
+    return out
+
+
+# --------------------------------------------------------------------------- the rules
+
+
+def test_no_import_circle_among_ceda_modules():
+    graph = import_graph(PACKAGE)
+    assert len(graph) > 50 and sum(map(len, graph.values())) > 100  # it read the package
+    cycles = import_cycles(graph)
+    detail = [
+        " <-> ".join(c) + ": " + "; ".join(f"{m} -> {sorted(graph[m] & set(c))}" for m in c)
+        for c in cycles
+    ]
+    assert not cycles, "import circles:\n" + "\n".join(detail)
+
+
+def test_no_function_over_the_limit_outside_the_allowlist():
+    found = {f.name: f for f in functions(PACKAGE)}
+    problems = []
+    for f in found.values():
+        if f.length <= MAX_LINES:
+            continue
+        where = f"{f.name} ({f.path.relative_to(ROOT)}:{f.line}, {f.length} lines)"
+        kind = ALLOWED.get(f.name, (None, ""))[0]
+        if kind is None:
+            problems.append(f"{where}: over {MAX_LINES} lines; split it")
+        elif kind == "declarative" and f.body > MAX_LINES:
+            problems.append(f"{where}: its body alone is {f.body} lines; split the body")
+    for name in ALLOWED:
+        if name not in found:
+            problems.append(f"{name}: allowlisted but gone; delete its ALLOWED entry")
+        elif found[name].length <= MAX_LINES:
+            problems.append(f"{name}: {found[name].length} lines now; delete its ALLOWED entry")
+    assert not problems, "\n".join(problems)
+
+
+def test_allowlist_entries_say_why():
+    for name, (kind, note) in ALLOWED.items():
+        assert name.startswith("ceda.") and kind in ("declarative", "pending"), name
+        assert len(note) > 15, name
+
+
+# ------------------------------------------------------- the walkers see what they must
+
+
+def write_package(root: Path, files: dict[str, str]) -> Path:
+    for rel, text in files.items():
+        path = root / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    return root / "pkg"
+
+
+CIRCLE = ["pkg.a", "pkg.sub.b"]  # pkg/sub/b.py imports pkg.a back in every case below
+TYPE_ONLY = "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import pkg.sub.b\n"
+
+
+@pytest.mark.parametrize(
+    ("a_text", "sub_init", "expected"),
+    [
+        pytest.param("from pkg.sub import b\n", "", CIRCLE, id="module-level"),
+        pytest.param("def f():\n    from pkg.sub.b import g\n", "", CIRCLE, id="in-function"),
+        pytest.param(TYPE_ONLY, "", CIRCLE, id="type-only"),
+        pytest.param("from .sub import b\n", "", CIRCLE, id="relative"),
+        pytest.param(
+            "from pkg.sub import thing\n",  # a name of the package: an edge to its __init__
+            "thing = 1\nfrom pkg.a import x\n",
+            ["pkg.a", "pkg.sub"],
+            id="package-name",
+        ),
+    ],
+)
+def test_the_import_walker_finds_every_kind_of_circle(tmp_path, a_text, sub_init, expected):
+    pkg = write_package(
+        tmp_path,
+        {
+            "pkg/__init__.py": "",
+            "pkg/a.py": a_text,
+            "pkg/sub/__init__.py": sub_init,
+            "pkg/sub/b.py": "from ..a import x\n",
+            "pkg/c.py": "import pkg.a\n",  # into the circle, not part of it
+        },
+    )
+    assert import_cycles(import_graph(pkg)) == [expected]
+
+
+def test_the_import_walker_passes_a_layered_package(tmp_path):
+    pkg = write_package(
+        tmp_path,
+        {
+            "pkg/__init__.py": "from pkg.top import run\n",  # re-export: no circle counted
+            "pkg/base.py": "X = 1\n",
+            "pkg/mid.py": "from pkg.base import X\n",
+            "pkg/top.py": "from pkg import mid\ndef run():\n    from pkg.base import X\n",
+        },
+    )
+    graph = import_graph(pkg)
+    assert graph["pkg.top"] == {"pkg.mid", "pkg.base"} and graph["pkg"] == {"pkg.top"}
+    assert import_cycles(graph) == []
+
+
+def test_function_lengths_are_measured_per_def(tmp_path):
+    body = "".join(f"    x{i} = {i}\n" for i in range(101))
+    pkg = write_package(
+        tmp_path,
+        {
+            "pkg/__init__.py": "",
+            "pkg/m.py": (
+                "class K:\n    @staticmethod\n    def long(\n        a: int = 1,\n    ) -> None:\n"
+                + body.replace("    x", "        x")
+                + "def outer():\n    def inner():\n        pass\n    return inner\n"
+            ),
+        },
+    )
+    found = {f.name: f for f in functions(pkg)}
+    assert set(found) == {"pkg.m.K.long", "pkg.m.outer", "pkg.m.outer.inner"}
+    assert found["pkg.m.K.long"].length == 104 and found["pkg.m.K.long"].body == 101
+    assert found["pkg.m.outer"].length == 4 and found["pkg.m.outer.inner"].length == 2
