@@ -1,5 +1,6 @@
 """The house rules, read from the source (issue 17): no import circle among ``ceda`` modules,
-and no function longer than :data:`MAX_LINES` except the allowlist below.
+packages importing only down the layers of docs/architecture.md (named exceptions), and no
+function longer than :data:`MAX_LINES` except the allowlist below.
 
 What counts as an import: every ``import`` / ``from ... import`` statement anywhere in a
 file — module level, inside functions and methods, and under ``if TYPE_CHECKING:`` (a
@@ -62,6 +63,33 @@ ALLOWED: dict[str, tuple[str, str]] = {
 }
 
 
+# The layers of docs/architecture.md, lowest first: a module imports its own layer or lower
+# ones. The root package (``ceda/__init__.py``, re-exporting config and env) sits with env.
+LAYERS: tuple[tuple[str, ...], ...] = (
+    ("errors", "rng", "config"),
+    ("planning",),
+    ("env", "ceda"),
+    ("policies",),
+    ("flight", "replay"),
+    ("experiments",),
+    ("agents",),
+    ("bench", "cli"),
+)
+# Imports from a lower layer up into a higher one that are there on purpose, each inside a
+# function (so nothing higher loads when the lower module does). A new one fails the test;
+# one that disappears fails it too (delete the entry).
+UPWARD: dict[tuple[str, str], str] = {
+    ("ceda.policies.resolve", "ceda.agents.policy"): (
+        "a checkpoint path typed after --policy becomes the trained CedaPolicy"
+    ),
+    ("ceda.policies.heuristics", "ceda.agents.actions"): (
+        "random_targets: random choices in the learned policy's target action space"
+    ),
+    ("ceda.experiments.jobs", "ceda.agents.config"): "the multi-seed `ceda train` job",
+    ("ceda.experiments.jobs", "ceda.agents.train"): "the multi-seed `ceda train` job",
+}
+
+
 # --------------------------------------------------------------------------- the source
 
 
@@ -76,14 +104,28 @@ def module_files(package: Path) -> dict[str, Path]:
     return out
 
 
-def import_graph(package: Path) -> dict[str, set[str]]:
+def import_nodes(tree: ast.AST, in_functions: bool) -> list[ast.Import | ast.ImportFrom]:
+    """The import statements of a module; without ``in_functions``, only those that run
+    when the module is imported (module level, class bodies, ``if``/``try`` blocks)."""
+    out: list[ast.Import | ast.ImportFrom] = []
+    todo = [tree]
+    while todo:
+        node = todo.pop()
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            out.append(node)
+        elif in_functions or not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            todo.extend(ast.iter_child_nodes(node))
+    return out
+
+
+def import_graph(package: Path, in_functions: bool = True) -> dict[str, set[str]]:
     """Module -> the modules of ``package`` it imports (see the module docstring)."""
     files = module_files(package)
     graph: dict[str, set[str]] = {}
     for name, path in files.items():
         here = name if path.name == "__init__.py" else name.rpartition(".")[0]
         edges: set[str] = set()
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        for node in import_nodes(ast.parse(path.read_text(), str(path)), in_functions):
             if isinstance(node, ast.Import):
                 edges.update(a.name for a in node.names if a.name in files)
             elif isinstance(node, ast.ImportFrom):
@@ -196,6 +238,31 @@ def test_no_import_circle_among_ceda_modules():
     assert not cycles, "import circles:\n" + "\n".join(detail)
 
 
+def layer_of(module: str) -> int:
+    parts = module.split(".")
+    top = parts[1] if len(parts) > 1 else parts[0]
+    for rank, packages in enumerate(LAYERS):
+        if top in packages:
+            return rank
+    raise AssertionError(f"{module}: its package {top!r} is in no layer; add it to LAYERS")
+
+
+def test_packages_follow_the_layers():
+    graph = import_graph(PACKAGE)
+    upward = {(m, t) for m, targets in graph.items() for t in targets if layer_of(t) > layer_of(m)}
+    new = sorted(upward - set(UPWARD))
+    gone = sorted(set(UPWARD) - upward)
+    assert not new, "imports up the layers (docs/architecture.md):\n" + "\n".join(
+        f"{m} -> {t}" for m, t in new
+    )
+    assert not gone, f"UPWARD entries no longer in the code, delete them: {gone}"
+    at_import = import_graph(PACKAGE, in_functions=False)
+    eager = sorted((m, t) for m, t in UPWARD if t in at_import[m])
+    assert not eager, (
+        f"upward imports that run at import time (move them into the function): {eager}"
+    )
+
+
 def test_no_function_over_the_limit_outside_the_allowlist():
     found = {f.name: f for f in functions(PACKAGE)}
     problems = []
@@ -278,6 +345,7 @@ def test_the_import_walker_passes_a_layered_package(tmp_path):
     )
     graph = import_graph(pkg)
     assert graph["pkg.top"] == {"pkg.mid", "pkg.base"} and graph["pkg"] == {"pkg.top"}
+    assert import_graph(pkg, in_functions=False)["pkg.top"] == {"pkg.mid"}
     assert import_cycles(graph) == []
 
 
