@@ -28,7 +28,13 @@ from ceda.flight import (
 )
 from ceda.flight.conditions import HIGH_HAZARD_OVERRIDES
 from ceda.flight.geometry import latlon_at, ne_offset_m
-from ceda.flight.vehicle import FlightMode, LandedState, MultirotorParams, SimMultirotor
+from ceda.flight.vehicle import (
+    ARM_DENIED_HEALTH,
+    FlightMode,
+    LandedState,
+    MultirotorParams,
+    SimMultirotor,
+)
 from ceda.policies import make_policy
 
 runner = CliRunner()
@@ -145,7 +151,7 @@ def _hovering(params: MultirotorParams | None = None) -> SimMultirotor:
 
 def test_vehicle_refuses_what_px4_refuses():
     v = SimMultirotor()
-    assert v.arm() == (False, "pre-arm checks not passed yet")
+    assert v.arm() == (False, "Arming denied: pre-arm checks not passed yet")
     assert not v.takeoff()[0]  # disarmed
     assert not v.start_offboard()[0]  # no setpoint stream yet
     v.advance(1.5)
@@ -155,44 +161,63 @@ def test_vehicle_refuses_what_px4_refuses():
     assert not v.armed
 
 
+def test_after_an_offboard_flight_it_returns_to_offboard_and_refuses_to_arm():
+    # PX4 1.16/1.17 (FIELD-NOTES): after landing and disarming it goes back to the last
+    # user-selected mode that allows arming, OFFBOARD, where arming needs a live stream
+    v = _hovering()
+    v.land()
+    v.advance(5.0 / v.p.land_speed + v.p.disarm_after_land_s + 1.0)  # nobody streams now
+    assert v.on_ground and not v.armed and v.mode == FlightMode.OFFBOARD
+    assert v.arm() == (False, ARM_DENIED_HEALTH)
+    assert v.hold()[0] and v.arm()[0]  # Hold allows arming
+    # with a live stream, arming in offboard is allowed, as in PX4
+    assert v.disarm()[0] and v.mode == FlightMode.HOLD  # Hold was the last user choice
+    assert v.start_offboard()[0] is False  # stale stream: PX4 refuses offboard too
+    v.set_offboard_setpoint((0.0, 0.0, v.ground_down))
+    assert v.start_offboard()[0] and v.arm()[0]
+
+
 def test_kinematic_tracks_a_2m_step_within_limits_and_settles():
     v = _hovering()
     p = v.p
     t0 = v.t
     v.set_offboard_setpoint((2.0, 0.0, v.ground_down - 5.0))
-    prev = (v.vn, v.ve)
-    max_speed = max_accel = overshoot = 0.0
+    max_speed = max_thrust = overshoot = 0.0
     settled_at = None
-    for _ in range(int(6.0 / p.dt)):
+    for _ in range(int(8.0 / p.dt)):
         v.refresh_offboard_setpoint()
         v.step(p.dt)
-        acc = math.hypot(v.vn - prev[0], v.ve - prev[1]) / p.dt
-        prev = (v.vn, v.ve)
         max_speed = max(max_speed, math.hypot(v.vn, v.ve))
-        max_accel = max(max_accel, acc)
+        max_thrust = max(max_thrust, math.hypot(v.an, v.ae))
         overshoot = max(overshoot, v.n - 2.0)
         if abs(v.n - 2.0) > 0.3:
             settled_at = None
         elif settled_at is None:
             settled_at = v.t - t0
-    assert max_speed <= p.max_speed_xy
-    assert max_accel <= p.max_accel_xy + 1e-9
-    assert overshoot < 0.3
-    # PX4 SITL settles a 2 m step within 0.3 m in 2–3.5 s (FIELD-NOTES); the model in < 3.5 s
-    assert settled_at is not None and settled_at < 3.5
+    assert max_thrust <= p.max_accel_xy + 1e-9
+    # PX4 SITL (SIH), 2 m steps: peak speed 1.17-1.32 m/s, overshoot 0.09-0.30 m, settled
+    # within 0.3 m after 2.7-3.8 s (tests/data/px4_sih_responses.json)
+    assert 1.0 < max_speed < 1.5
+    assert overshoot < 0.35
+    assert settled_at is not None and 2.0 < settled_at < 4.0
     assert abs(v.n - 2.0) < 0.1 and abs(v.e) < 1e-9 and v.height == pytest.approx(5.0, abs=0.05)
 
 
 def test_speed_and_acceleration_limits_hold_on_a_long_move():
     v = _hovering()
     v.set_offboard_setpoint((200.0, 0.0, v.ground_down - 5.0))
-    speeds = []
+    speeds, tilts = [], []
     for _ in range(int(20 / v.p.dt)):
         v.refresh_offboard_setpoint()
         v.step(v.p.dt)
         speeds.append(math.hypot(v.vn, v.ve))
-    assert max(speeds) <= v.p.max_speed_xy + 0.6  # velocity loop overshoot stays small
-    assert max(speeds) > 0.9 * v.p.max_speed_xy
+        tilts.append(v.tilt)
+    # tilt-limited thrust against linear drag: the speed tops out at g·tan(45°) / k
+    top = v.p.top_speed_xy
+    assert top == pytest.approx(9.80665, abs=1e-6)
+    assert max(speeds) <= top + 1e-6 and max(speeds) > 0.97 * top
+    assert max(tilts) <= math.radians(v.p.tilt_max_deg) + 1e-9
+    assert max(tilts) > math.radians(v.p.tilt_max_deg - 1.0)
 
 
 def test_vehicle_holds_when_offboard_setpoints_stop():

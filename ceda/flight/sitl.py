@@ -378,11 +378,11 @@ class TestVehicle:
                 int(math.degrees(v.yaw) % 360 * 100),
             )
         elif name == "ATTITUDE":
-            # tilt from the commanded horizontal acceleration, in the body frame
+            # the model's tilt vector (towards north, east) in the body frame
             cy, sy = math.cos(v.yaw), math.sin(v.yaw)
-            ax = cy * v.an + sy * v.ae
-            ay = -sy * v.an + cy * v.ae
-            mav.attitude_send(ms, math.atan2(ay, 9.81), -math.atan2(ax, 9.81), v.yaw, 0.0, 0.0, 0.0)
+            forward = cy * v.tilt_n + sy * v.tilt_e
+            right = -sy * v.tilt_n + cy * v.tilt_e
+            mav.attitude_send(ms, right, -forward, v.yaw, 0.0, 0.0, 0.0)
         elif name == "EXTENDED_SYS_STATE":
             mav.extended_sys_state_send(0, int(v.landed_state))
         elif name == "SYS_STATUS":
