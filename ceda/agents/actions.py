@@ -14,14 +14,16 @@ waiting patient unless the battery forces it). A slot whose patient is not activ
 flown as ``M`` (wait), and so is ``M + 1`` while patients are still to come.
 
 The world still receives primitive moves: each choice becomes the first move of the
-hazard-aware shortest path the smart baselines fly (:func:`ceda.policies.schedulers.drive`),
-then a separation rule (:func:`separate`) makes sure no two drones can collide. Under
-every choice sits the failsafe the smart baselines use: a drone whose battery no longer
-covers the way home (× 1.2, + 2 units) or whose way home no longer fits before the
-horizon flies home and lands, whatever the network chooses (an autopilot's low-battery
-return-to-launch). So the network learns which patient to serve, when to wait and when
-to land, and not grid path finding around 200 obstacle cells from a 5 × 5 window, which
-measured as the bottleneck of primitive moves (docs/model-card.md, "Why target choices").
+hazard-aware shortest path the smart baselines fly (:func:`ceda.policies.schedulers.drive`,
+computed for all worlds at once by :class:`ceda.policies.follower.BatchedFollower`), then
+a separation rule (:meth:`~ceda.policies.follower.BatchedFollower.separate`) makes sure no
+two drones can collide. Under every choice sits the failsafe the smart baselines use: a
+drone whose battery no longer covers the way home (× 1.2, + 2 units) or whose way home no
+longer fits before the horizon flies home and lands, whatever the network chooses (an
+autopilot's low-battery return-to-launch). So the network learns which patient to serve,
+when to wait and when to land, and not grid path finding around 200 obstacle cells from a
+5 × 5 window, which measured as the bottleneck of primitive moves (docs/model-card.md,
+"Why target choices").
 """
 
 from __future__ import annotations
@@ -34,18 +36,10 @@ import torch
 from ceda.agents.masking import legal_actions, legal_actions_torch, neighbour_slots
 from ceda.config import EnvConfig
 from ceda.env.observation import ObservationLayout
-from ceda.env.types import NUM_ACTIONS, Action, PatientStatus
+from ceda.env.types import NUM_ACTIONS, PatientStatus
 from ceda.errors import CedaError
-from ceda.planning.hazard import CostField
-from ceda.policies.schedulers import (
-    MARGIN,
-    SAFETY,
-    FieldCache,
-    drive,
-    home_costs,
-    must_return,
-    next_cells,
-)
+from ceda.policies.follower import BatchedFollower
+from ceda.policies.schedulers import MARGIN, SAFETY
 
 if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
@@ -100,7 +94,7 @@ class TargetActions:
         self.wait, self.land = self.m, self.m + 1
         self._timers = np.asarray(layout.groups["timers"])
         self._timers_t = torch.from_numpy(self._timers.copy())
-        self._fields = FieldCache()
+        self._follower = BatchedFollower()  # paths for all worlds at once
         self._returning = np.zeros((0, 0), dtype=bool)  # [B, N] forced home (failsafe)
 
     def legal(self, obs: np.ndarray) -> np.ndarray:
@@ -120,7 +114,7 @@ class TargetActions:
         return torch.cat([patients, wait, land], dim=-1)
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
-        self._fields.forget(worlds)  # a reset world may have a new map
+        self._follower.forget(worlds)  # a reset world may have a new map
         shape = (env.num_envs, env.num_drones)
         if worlds is None or self._returning.shape != shape:
             self._returning = np.zeros(shape, dtype=bool)
@@ -142,66 +136,33 @@ class TargetActions:
             )
         if self._returning.shape != s.landed.shape:
             self.reset(env)
-        zone_cells = env.zones[:, 1] * w + env.zones[:, 0]
-        actions = np.empty_like(choice)
+        b, n = choice.shape
+        f = self._follower
+        f.sync(env)
+        here = s.pos[..., 1] * w + s.pos[..., 0]
+        airborne = ~s.landed
+        # the failsafe return (an autopilot's low-battery RTL, and the mission's end):
+        # the smart baselines' rule, sticky once it fires
+        self._returning |= f.must_return(env, here, ~self._returning, SAFETY, MARGIN)
         slot = np.minimum(choice, self.m - 1)
-        for e in range(choice.shape[0]):
-            steps_f, energy_f = self._fields.get(env, e)
-            here = s.pos[e, :, 1] * w + s.pos[e, :, 0]
-            # the failsafe return (an autopilot's low-battery RTL, and the mission's end):
-            # the smart baselines' rule, sticky once it fires
-            home_steps, home_energy = home_costs(steps_f, energy_f, zone_cells, here)
-            self._returning[e] |= must_return(env, e, home_steps, home_energy, SAFETY, MARGIN)
-            cells = s.roster.cell[e, slot[e]]
-            # a slot whose patient is not active (never legal, but a caller may send it)
-            # is flown as "wait": no drone parks on a served patient's cell
-            to_patient = (choice[e] < self.m) & (s.status[e, slot[e]] == PatientStatus.ACTIVE)
-            to_patient &= ~self._returning[e]
-            # "land" while patients are still to come is flown as "wait" (the dispatcher
-            # knows the roster's size, as the smart baselines do), unless forced home
-            pending = bool((s.status[e] == PatientStatus.PENDING).any())
-            land = self._returning[e] | ((choice[e] == self.land) & ~pending)
-            target = np.where(to_patient, cells[:, 1] * w + cells[:, 0], zone_cells)
-            hover = ~to_patient & ~land
-            act = drive(env, e, steps_f, here, target, hover, ~s.landed[e])
-            actions[e] = separate(env, e, steps_f, here, target, act, ~s.landed[e])
-        return actions
-
-
-def separate(
-    env: VecDroneDeliveryEnv,
-    e: int,
-    field: CostField,
-    here: np.ndarray,
-    target: np.ndarray,
-    act: np.ndarray,
-    airborne: np.ndarray,
-) -> np.ndarray:
-    """Moves of world e's airborne drones that can never collide, whatever moves fail.
-
-    A drone may end a step where it is (a failed or blocked move) or where it moves, so
-    every drone keeps out of every other drone's cell, and drone j also out of the cells
-    drones before it move into. Then no two drones can end in one cell or swap. A drone
-    whose move breaks the rule takes its cheapest other move that keeps it, and stays
-    put (``LAND`` away from its zone: an invalid landing, never a collision) if none does.
-    """
-    act = act.copy()
-    graph = env.graphs[e]
-    nxt = next_cells(env, e, here, act)
-    for j in np.flatnonzero(airborne):
-        others = [i for i in np.flatnonzero(airborne) if i != j]
-        banned = {int(here[i]) for i in others} | {int(nxt[i]) for i in others if i < j}
-        if int(nxt[j]) not in banned:
-            continue
-        f = field.fields(np.array([target[j]]))[0]
-        options = [
-            (field.enter[cell] + f[cell], k)
-            for k, cell in enumerate(graph.neighbors[here[j]])
-            if cell < graph.size and int(cell) not in banned
-        ]
-        act[j] = min(options)[1] if options else int(Action.LAND)
-        nxt[j] = next_cells(env, e, here[j : j + 1], act[j : j + 1])[0]
-    return act
+        # a slot whose patient is not active (never legal, but a caller may send it)
+        # is flown as "wait": no drone parks on a served patient's cell
+        active = np.take_along_axis(s.status, slot, axis=1) == PatientStatus.ACTIVE
+        to_patient = (choice < self.m) & active & ~self._returning
+        # "land" while patients are still to come is flown as "wait" (the dispatcher
+        # knows the roster's size, as the smart baselines do), unless forced home
+        pending = (s.status == PatientStatus.PENDING).any(axis=1)
+        land = self._returning | ((choice == self.land) & ~pending[:, None])
+        target = np.where(to_patient, n + slot, np.arange(n))  # the follower's field slots
+        cell = f.slot_cells[np.arange(b)[:, None], target]
+        hover = ~to_patient & ~land
+        nbr = f.neighbours(here)
+        act = f.drive(here, target, cell, hover, airborne, nbr)
+        # separation: no airborne drone moves into another's cell, nor into a cell an
+        # earlier drone moves into, so no two can end in one cell or swap, whatever moves
+        # fail; a drone breaking it takes its cheapest other move, or stays put (LAND
+        # away from its zone: an invalid landing, never a collision)
+        return f.separate(here, target, act, airborne, nbr)
 
 
 def make_action_space(

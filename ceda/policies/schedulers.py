@@ -26,6 +26,7 @@ import numpy as np
 from ceda.env.types import Action, PatientStatus
 from ceda.planning.hazard import CostField, energy_field, step_field
 from ceda.policies.base import register
+from ceda.policies.follower import BatchedFollower
 
 if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
@@ -36,41 +37,50 @@ SAFETY, MARGIN = 1.2, 2.0
 
 
 def priority(rule: str, cost: np.ndarray, timer: np.ndarray, weight: np.ndarray) -> np.ndarray:
-    """Key of each (drone, patient) pair, ``float64[N, P]``; lower is served first."""
+    """Key of each (drone, patient) pair, ``float64[..., N, P]`` from costs ``[..., N, P]``
+    and patients' timers and weights ``[..., P]`` (leading axes: worlds); lower is served
+    first."""
     big = 1e6
+    timer, weight = timer[..., None, :], weight[..., None, :]
     if rule == "edf":
-        return timer[None, :] * big + cost
+        return timer * big + cost
     if rule == "nnpw":
-        return -weight[None, :] / (cost + 1.0)
+        return -weight / (cost + 1.0)
     if rule == "slf":
         # a patient's laxity counts from its nearest drone; that drone serves it
-        lax = timer - np.min(cost, axis=0, initial=np.inf)
+        lax = timer - np.min(cost, axis=-2, initial=np.inf, keepdims=True)
         order = np.where(lax >= 0, lax, big - lax)
-        return order[None, :] * big + cost
+        return order * big + cost
     if rule == "pds":
-        return -weight[None, :] * big * big + timer[None, :] * big + cost
+        return -weight * big * big + timer * big + cost
     raise ValueError(f"rule {rule!r} is unknown: choose one of {', '.join(RULES)}")
 
 
 def greedy_claims(key: np.ndarray) -> np.ndarray:
-    """Exclusive assignment from a key matrix ``[N, P]`` (inf = infeasible): the best
-    remaining pair first. Returns the patient column of each drone, -1 if none."""
-    key = key.astype(np.float64, copy=True)
-    n = key.shape[0]
-    out = np.full(n, -1, dtype=np.int64)
-    for _ in range(min(key.shape)):
-        flat = int(np.argmin(key))
-        i, p = divmod(flat, key.shape[1])
-        if not np.isfinite(key[i, p]):
+    """Exclusive assignment from a key matrix ``[..., N, P]`` (inf = infeasible; leading
+    axes: independent worlds): the best remaining pair first. Returns the patient column
+    of each drone, -1 if none, ``int64[..., N]``."""
+    key = np.array(key, dtype=np.float64)  # a copy: claimed rows and columns are struck
+    lead, (n, p) = key.shape[:-2], key.shape[-2:]
+    k = int(np.prod(lead, dtype=np.int64))
+    key = key.reshape(k, n, p)
+    out = np.full((k, n), -1, dtype=np.int64)
+    worlds = np.arange(k)
+    for _ in range(min(n, p)):
+        i, c = np.divmod(np.argmin(key.reshape(k, -1), axis=1), p)
+        ok = np.isfinite(key[worlds, i, c])  # once a world's best is inf it stays inf
+        if not ok.any():
             break
-        out[i] = p
-        key[i, :] = np.inf
-        key[:, p] = np.inf
-    return out
+        w, i, c = worlds[ok], i[ok], c[ok]
+        out[w, i] = c
+        key[w, i, :] = np.inf
+        key[w, :, c] = np.inf
+    return out.reshape(*lead, n)
 
 
 class SmartScheduler:
-    """Claim-based, hazard-aware, battery-aware scheduler with a priority rule."""
+    """Claim-based, hazard-aware, battery-aware scheduler with a priority rule, decided
+    for all worlds at once (:class:`ceda.policies.follower.BatchedFollower`)."""
 
     def __init__(self, rule: str, safety: float = SAFETY, margin: float = MARGIN) -> None:
         if rule not in RULES:
@@ -79,74 +89,96 @@ class SmartScheduler:
         self.name = f"smart_{rule}" if rule in ("edf", "nnpw") else rule
         self.safety = safety
         self.margin = margin
-        self._fields = FieldCache()
+        self._follower = BatchedFollower()
         self._returning = np.zeros((0, 0), dtype=bool)
         self._claims = np.zeros((0, 0), dtype=np.int64)  # roster index per drone, -1 none
-        self._events: dict[int, bytes] = {}
+        # the event each world last decided at (status, returning); claims are kept while
+        # it stays the same
+        self._seen = np.zeros(0, dtype=bool)
+        self._event_status = np.zeros((0, 0), dtype=np.int8)
+        self._event_returning = np.zeros((0, 0), dtype=bool)
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
-        if worlds is None or self._returning.shape != (env.num_envs, env.num_drones):
-            self._returning = np.zeros((env.num_envs, env.num_drones), dtype=bool)
-            self._claims = np.full((env.num_envs, env.num_drones), -1, dtype=np.int64)
-            self._fields.forget()
-            self._events.clear()
+        b, n = env.num_envs, env.num_drones
+        if worlds is None or self._returning.shape != (b, n):
+            self._returning = np.zeros((b, n), dtype=bool)
+            self._claims = np.full((b, n), -1, dtype=np.int64)
+            self._follower.forget()
+            self._seen = np.zeros(b, dtype=bool)
         else:
+            worlds = np.asarray(worlds, dtype=np.int64)
             self._returning[worlds] = False
             self._claims[worlds] = -1
-            self._fields.forget(worlds)
-            for w in worlds:
-                self._events.pop(int(w), None)
+            self._follower.forget(worlds)
+            self._seen[worlds] = False
 
     def act(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
         s, cfg = env.state, env.cfg
         b, n = s.pos.shape[:2]
         if self._returning.shape != (b, n):
             self.reset(env)
-        w = cfg.width
-        actions = np.full((b, n), int(Action.LAND), dtype=np.int64)
-        zone_cells = env.zones[:, 1] * w + env.zones[:, 0]
-        for e in range(b):
-            steps_f, energy_f = self._fields.get(env, e)
-            here = s.pos[e, :, 1] * w + s.pos[e, :, 0]
-            airborne = ~s.landed[e]
-            home_steps, home_energy = home_costs(steps_f, energy_f, zone_cells, here)
-            self._returning[e] |= must_return(
-                env, e, home_steps, home_energy, self.safety, self.margin
-            )
-            target = zone_cells.copy()
-            active = np.flatnonzero(s.status[e] == PatientStatus.ACTIVE)
-            free = airborne & ~self._returning[e]
-            # claims are kept between events (spawn, delivery, expiry) so that a drone does
-            # not dither between targets whose keys change as it moves
-            event = s.status[e].tobytes() + self._returning[e].tobytes()
-            keep = self._events.get(e) == event
-            self._events[e] = event
-            claimed = np.full(n, -1)  # roster index of each drone's claim, -1 for none
-            if keep:
-                claimed = np.where(free, self._claims[e], -1)
-            elif active.size and free.any():
-                cells = s.roster.cell[e, active]
-                pc = cells[:, 1] * w + cells[:, 0]
-                cost = steps_f.fields(pc)[:, here].T  # [N, P]
-                go = energy_f.fields(pc)[:, here].T
-                back = energy_f.fields(zone_cells)[:, pc]  # [N, P] energy home from p
-                feasible = (
-                    free[:, None]
-                    & np.isfinite(cost)
-                    & (go + self.safety * back + self.margin < s.battery[e][:, None])
-                    & (s.t[e] + cost + self.safety * home_steps.max() < cfg.horizon)
-                )
-                key = priority(self.rule, cost, s.timer[e, active], s.weight[e, active])
-                column = greedy_claims(np.where(feasible, key, np.inf))
-                claimed = np.where(column >= 0, active[np.maximum(column, 0)], -1)
-            self._claims[e] = claimed
-            has = claimed >= 0
-            cells = s.roster.cell[e, claimed[has]]
-            target[has] = cells[:, 1] * w + cells[:, 0]
-            pending = (s.status[e] == PatientStatus.PENDING).any()
-            idle = free & (claimed < 0) & (pending | (active.size > 0))
-            actions[e] = drive(env, e, steps_f, here, target, idle, airborne)
-        return actions
+        f = self._follower
+        f.sync(env)
+        here = s.pos[..., 1] * cfg.width + s.pos[..., 0]
+        airborne = ~s.landed
+        self._returning |= f.must_return(env, here, ~self._returning, self.safety, self.margin)
+        status = s.status
+        active = status == PatientStatus.ACTIVE
+        free = airborne & ~self._returning
+        # claims are kept between events (spawn, delivery, expiry) so that a drone does
+        # not dither between targets whose keys change as it moves
+        keep = self._seen.copy()
+        if keep.any():
+            keep &= (status == self._event_status).all(axis=1)
+            keep &= (self._returning == self._event_returning).all(axis=1)
+        self._seen[:] = True
+        self._event_status, self._event_returning = status.copy(), self._returning.copy()
+        claimed = np.where(keep[:, None] & free, self._claims, -1)  # roster index, -1 none
+        todo = ~keep & active.any(axis=1) & free.any(axis=1)
+        if todo.any():
+            worlds = np.flatnonzero(todo)
+            claimed[worlds] = self._claim(env, worlds, here, active[worlds], free[worlds])
+        self._claims = claimed
+        has = claimed >= 0
+        slot = np.where(has, n + claimed, np.arange(n))
+        cell = f.slot_cells[np.arange(b)[:, None], slot]
+        pending = (status == PatientStatus.PENDING).any(axis=1)
+        idle = free & ~has & (pending | active.any(axis=1))[:, None]
+        return f.drive(here, slot, cell, idle, airborne, f.neighbours(here))
+
+    def _claim(
+        self,
+        env: VecDroneDeliveryEnv,
+        worlds: np.ndarray,
+        here: np.ndarray,
+        active: np.ndarray,
+        free: np.ndarray,
+    ) -> np.ndarray:
+        """New claims (roster index per drone, -1 none) of ``worlds`` [K]: feasible pairs
+        (reachable, battery and horizon allow the trip and the way home), best key first."""
+        s, f = env.state, self._follower
+        k, (n, m) = len(worlds), (here.shape[1], active.shape[1])
+        hk = here[worlds]  # [K, N]
+        pk, pj = np.nonzero(active)
+        cost = np.full((k, n, m), np.inf)
+        go = np.full((k, n, m), np.inf)
+        cost[pk, :, pj] = f.values("steps", worlds[pk], n + pj, hk[pk])
+        go[pk, :, pj] = f.values("energy", worlds[pk], n + pj, hk[pk])
+        wi, di = np.repeat(worlds, n), np.tile(np.arange(n), k)
+        # energy home from each patient cell, and each drone's expected steps home
+        back = f.values("energy", wi, di, np.repeat(f.slot_cells[worlds, n:], n, axis=0))
+        back = back.reshape(k, n, m)
+        home_steps = f.values("steps", wi, di, hk.reshape(-1)).reshape(k, n)
+        t = s.t[worlds][:, None, None]
+        feasible = (
+            free[:, :, None]
+            & active[:, None, :]
+            & np.isfinite(cost)
+            & (go + self.safety * back + self.margin < s.battery[worlds][:, :, None])
+            & (t + cost + self.safety * home_steps.max(axis=1)[:, None, None] < env.cfg.horizon)
+        )
+        key = priority(self.rule, cost, s.timer[worlds], s.weight[worlds])
+        return greedy_claims(np.where(feasible, key, np.inf))
 
 
 class FieldCache:

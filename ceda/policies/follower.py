@@ -1,0 +1,487 @@
+"""The smart baselines' path follower for every world at once (issue 16, part 4).
+
+The same decisions as the per-world functions of :mod:`ceda.policies.schedulers`
+(:func:`~ceda.policies.schedulers.drive`, :func:`~ceda.policies.schedulers.must_return`)
+and the target executor's separation rule, bit for bit, with NumPy over worlds and drones
+instead of Python over worlds (``tests/test_follower_batched.py`` keeps the per-world
+code as the reference and compares every action). What makes it fast:
+
+* the hazard-aware fields (expected steps, expected energy; :mod:`ceda.planning.hazard`)
+  of every world live in one pool of rows, indexed by (world, target slot): slot ``i < N``
+  is drone i's landing zone, slot ``N + j`` roster patient j. A row is computed (SciPy's
+  Dijkstra on the same graph and weights as :class:`~ceda.planning.hazard.CostField`) the
+  first time a decision reads it after the world's hazards, map or that patient's cell
+  changed, so a target nobody flies to costs nothing;
+* the battery rule reads the exact expected cost home only where bounds from the
+  breadth-first distance cannot settle it (``hops × lightest edge ≤ cost ≤ hops ×
+  heaviest edge``, with rounding slack, through the rule's monotone formula): a drone
+  far from its reserve and from the horizon needs no energy field at all;
+* the give-way and separation rules run over the drones in their fixed order, each
+  drone's test vectorized over the worlds.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+
+from ceda.env.types import Action
+from ceda.planning.grid import UNREACHABLE, GridGraph
+
+if TYPE_CHECKING:
+    from ceda.env.core import VecDroneDeliveryEnv
+
+_LAND = int(Action.LAND)
+# relative slack on the bounds of a field value: a path of k edges summed in float64 is
+# within k · 2^-53 of its exact sum, and k < 10^7 on any allowed grid (1024 × 1024)
+_SLACK = 1e-8
+_HAZARD_PENALTY = 0.5  # step_field's default, the one the smart baselines use
+
+
+class _GraphTables:
+    """What the follower needs of one obstacle map: neighbours, breadth-first distances
+    and first moves to each landing zone, and the layout of CostField's reversed CSR."""
+
+    def __init__(self, graph: GridGraph, zone_cells: np.ndarray) -> None:
+        n = graph.size
+        self.graph = graph
+        self.neighbors = graph.neighbors  # [n + 1, 4], the sentinel n where blocked
+        self.hop = graph.distance_fields(zone_cells)  # int32 [N, n + 1]
+        # GridGraph.first_moves(cell, zone) for every cell, as one table per zone
+        here = self.hop[:, :n]
+        nd = self.hop[:, graph.neighbors[:n]]  # [N, n, 4]
+        move = np.argmax(nd == (here - 1)[..., None], axis=2)
+        move = np.where((here > 0) & (here < UNREACHABLE), move, -1)
+        self.hover = np.concatenate([move, np.full((len(zone_cells), 1), -1)], axis=1)
+        # CostField's edges (u -> v, weight leave[u] + enter[v]) reversed into CSR; the
+        # layout does not depend on the weights, so each world's matrix reuses it
+        src = np.repeat(np.arange(n), 4)
+        dst = graph.neighbors[:n].reshape(-1)
+        keep = dst < n
+        src, dst = src[keep], dst[keep]
+        marker = sp.csr_matrix(
+            (np.arange(1, len(src) + 1, dtype=np.float64), (dst, src)), shape=(n, n)
+        )
+        order = marker.data.astype(np.int64) - 1
+        self.src, self.dst = src[order], dst[order]
+        self.indices, self.indptr = marker.indices, marker.indptr
+
+
+class _GraphSet:
+    """The maps in use, stacked so a gather over worlds is one fancy index (``slot``)."""
+
+    def __init__(self, zone_cells: np.ndarray) -> None:
+        self.zone_cells = zone_cells
+        self.tables: list[_GraphTables] = []
+        self._slot: dict[int, int] = {}
+        self.neighbors = np.zeros((0, 0, 4), np.int64)
+        self.hop = np.zeros((0, 0, 0), np.int32)
+        self.hover = np.zeros((0, 0, 0), np.int64)
+
+    def slot(self, graph: GridGraph) -> int:
+        k = self._slot.get(id(graph))
+        if k is not None and self.tables[k].graph is graph:
+            return k
+        t = _GraphTables(graph, self.zone_cells)
+        k = len(self.tables)
+        if k == len(self.neighbors):  # grow by doubling: a new map per episode stays cheap
+            cap = max(1, 2 * k)
+            self.neighbors = _grow(self.neighbors, cap, t.neighbors)
+            self.hop = _grow(self.hop, cap, t.hop)
+            self.hover = _grow(self.hover, cap, t.hover)
+        self.neighbors[k], self.hop[k], self.hover[k] = t.neighbors, t.hop, t.hover
+        self.tables.append(t)
+        self._slot[id(graph)] = k
+        return k
+
+
+def _grow(a: np.ndarray, cap: int, like: np.ndarray) -> np.ndarray:
+    out = np.zeros((cap, *like.shape), like.dtype)
+    if len(a):
+        out[: len(a)] = a
+    return out
+
+
+class _FieldStore:
+    """Rows ``float64[C + 1]`` (cost from every cell to one target; the sentinel column
+    inf) for (world, slot) pairs, in one growing pool with a free list."""
+
+    def __init__(self, b: int, slots: int, width: int) -> None:
+        self.index = np.full((b, slots), -1, np.int64)
+        self.rows = np.zeros((0, width))
+        self._free: list[int] = []
+
+    def release(self, worlds: np.ndarray, slots: np.ndarray | None = None) -> None:
+        if slots is None:
+            idx = self.index[worlds]
+            self.index[worlds] = -1
+        else:
+            idx = self.index[worlds, slots]
+            self.index[worlds, slots] = -1
+        self._free.extend(idx[idx >= 0].tolist())
+
+    def allocate(self, k: int) -> np.ndarray:
+        if len(self._free) < k:
+            old = len(self.rows)
+            grow = max(k - len(self._free), old, 16)
+            self.rows = np.concatenate([self.rows, np.zeros((grow, self.rows.shape[1]))])
+            self._free.extend(range(old, old + grow))
+        out, self._free = self._free[-k:], self._free[:-k]
+        return np.asarray(out, np.int64)
+
+
+class BatchedFollower:
+    """Fields, the battery rule, first moves, hovering, give-way and separation for all
+    worlds of a :class:`~ceda.env.core.VecDroneDeliveryEnv`."""
+
+    def __init__(self) -> None:
+        self._shape: tuple[int, int, int, int] | None = None
+
+    # ------------------------------------------------------------------ bookkeeping
+
+    def forget(self, worlds: np.ndarray | None = None) -> None:
+        """Drop the fields of ``worlds`` (all worlds when None): a reset world may have a
+        new map."""
+        if self._shape is None:
+            return
+        if worlds is None:
+            self._shape = None
+            return
+        w = np.asarray(worlds, np.int64).reshape(-1)
+        self._stale[w] = True
+
+    def sync(self, env: VecDroneDeliveryEnv) -> None:
+        """Bring the per-world data up to date with the world (call once per step)."""
+        s, cfg = env.state, env.cfg
+        b, n = s.pos.shape[:2]
+        m, c = s.status.shape[1], cfg.width * cfg.height
+        if self._shape != (b, n, m, c):
+            self._allocate(env, b, n, m, c)
+        changed = self._stale.copy()
+        self._stale[:] = False
+        graphs = env.graphs
+        mine = self._graph_of
+        for e in range(b):
+            if graphs[e] is not mine[e]:
+                changed[e] = True
+        p, h, w = cfg.view_radius, cfg.height, cfg.width
+        wind = s.wind[:, p : p + h, p : p + w]
+        signal = s.signal[:, p : p + h, p : p + w]
+        changed |= (wind != self._wind).any(axis=(1, 2))
+        changed |= (signal != self._signal).any(axis=(1, 2))
+        if changed.any():
+            self._new_epoch(env, np.flatnonzero(changed), wind, signal)
+        cells = s.roster.cell[..., 1] * w + s.roster.cell[..., 0]
+        moved = cells != self.slot_cells[:, n:]
+        if moved.any():  # hand-set patients (tests); a roster's cells are fixed otherwise
+            wi, j = np.nonzero(moved)
+            for store in (self._steps, self._energy):
+                store.release(wi, n + j)
+            self.slot_cells[:, n:] = cells
+
+    def _allocate(self, env: VecDroneDeliveryEnv, b: int, n: int, m: int, c: int) -> None:
+        cfg = env.cfg
+        self._shape = (b, n, m, c)
+        self.c = c
+        self.zone_cells = env.zones[:, 1] * cfg.width + env.zones[:, 0]
+        self._graphs = _GraphSet(self.zone_cells)
+        self.gidx = np.zeros(b, np.int64)
+        self._graph_of: list[GridGraph | None] = [None] * b
+        self._stale = np.ones(b, bool)
+        self._wind = np.zeros((b, cfg.height, cfg.width), bool)
+        self._signal = np.zeros((b, cfg.height, cfg.width), bool)
+        self.slot_cells = np.full((b, n + m), -1, np.int64)
+        self.slot_cells[:, :n] = self.zone_cells
+        # per world: leave and enter costs of both fields (enter with an inf sentinel, so
+        # a blocked neighbour never wins an argmin), and the bounds of the edge weights
+        self.enter = np.full((b, c + 1), np.inf)
+        self._leave = np.zeros((b, c))
+        self._leave_e = np.zeros((b, c))
+        self._enter_e = np.zeros((b, c))
+        self._w_steps = np.zeros((b, 2))  # lightest, heaviest edge
+        self._w_energy = np.zeros((b, 2))
+        self._csr: dict[tuple[int, str], sp.csr_matrix] = {}
+        self._steps = _FieldStore(b, n + m, c + 1)
+        self._energy = _FieldStore(b, n + m, c + 1)
+
+    def _new_epoch(
+        self, env: VecDroneDeliveryEnv, k: np.ndarray, wind: np.ndarray, signal: np.ndarray
+    ) -> None:
+        """Worlds ``k`` have new hazards or a new map: their fields start over."""
+        cfg = env.cfg
+        self._wind[k] = wind[k]
+        self._signal[k] = signal[k]
+        for e in k.tolist():
+            graph = env.graphs[e]
+            self._graph_of[e] = graph
+            self.gidx[e] = self._graphs.slot(graph)
+            self._csr.pop((e, "steps"), None)
+            self._csr.pop((e, "energy"), None)
+        if len(self._graphs.tables) > 2 * len(self.gidx) + 8:
+            self._compact(env)
+        self._steps.release(k)
+        self._energy.release(k)
+        # the same float operations as hazard.step_field / energy_field, on [K, C]
+        wk = wind[k].reshape(len(k), -1)
+        sk = signal[k].reshape(len(k), -1)
+        q = np.maximum((1.0 - cfg.p_fail * sk) * (1.0 - cfg.p_wind * wk), 1e-3)
+        leave = 1.0 / q
+        enter = _HAZARD_PENALTY * (wk | sk).astype(np.float64)
+        drain = np.where(wk, cfg.drain_wind, cfg.drain_base)
+        leave_e = (1.0 / q - 1.0) * drain
+        self._leave[k], self.enter[k, :-1] = leave, enter
+        self._leave_e[k], self._enter_e[k] = leave_e, drain
+        # fl(a + b) is monotone in a and b, so these bound every edge's float weight
+        self._w_steps[k, 0] = leave.min(axis=1) + enter.min(axis=1)
+        self._w_steps[k, 1] = leave.max(axis=1) + enter.max(axis=1)
+        self._w_energy[k, 0] = leave_e.min(axis=1) + drain.min(axis=1)
+        self._w_energy[k, 1] = leave_e.max(axis=1) + drain.max(axis=1)
+
+    def _compact(self, env: VecDroneDeliveryEnv) -> None:
+        """Keep only the maps worlds still use (a new map per episode adds up)."""
+        self._graphs = _GraphSet(self.zone_cells)
+        for e, graph in enumerate(self._graph_of):
+            if graph is not None:
+                self.gidx[e] = self._graphs.slot(graph)
+
+    # ------------------------------------------------------------------ fields
+
+    def _matrix(self, e: int, kind: str) -> sp.csr_matrix:
+        mat = self._csr.get((e, kind))
+        if mat is None:
+            t = self._graphs.tables[self.gidx[e]]
+            if kind == "steps":
+                data = self._leave[e, t.src] + self.enter[e, t.dst]
+            else:
+                data = self._leave_e[e, t.src] + self._enter_e[e, t.dst]
+            n = self.c
+            mat = sp.csr_matrix((data, t.indices, t.indptr), shape=(n, n))
+            self._csr[(e, kind)] = mat
+        return mat
+
+    def rows(self, kind: str, worlds: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """Pool rows of the ``kind`` ("steps" or "energy") field of each (world, slot),
+        computed where missing; index them as ``self.pool(kind)[row, cell]``."""
+        store = self._steps if kind == "steps" else self._energy
+        idx = store.index[worlds, slots]
+        miss = idx < 0
+        if miss.any():
+            pairs = np.unique(worlds[miss] * store.index.shape[1] + slots[miss])
+            pw, ps = np.divmod(pairs, store.index.shape[1])
+            cut = np.flatnonzero(np.diff(pw)) + 1
+            for wi, sl in zip(np.split(pw, cut), np.split(ps, cut)):
+                e = int(wi[0])
+                targets, inverse = np.unique(self.slot_cells[e, sl], return_inverse=True)
+                d = np.atleast_2d(dijkstra(self._matrix(e, kind), directed=True, indices=targets))
+                r = store.allocate(len(sl))
+                store.rows[r, :-1] = d[inverse]
+                store.rows[r, -1] = np.inf
+                store.index[e, sl] = r
+            idx = store.index[worlds, slots]
+        return idx
+
+    def pool(self, kind: str) -> np.ndarray:
+        return (self._steps if kind == "steps" else self._energy).rows
+
+    def values(self, kind: str, worlds: np.ndarray, slots: np.ndarray, cells: np.ndarray):
+        """Field values ``[K, ...]``: the cost from ``cells[k, ...]`` to slot k's target."""
+        r = self.rows(kind, worlds, slots)
+        return self.pool(kind)[r.reshape(r.shape + (1,) * (cells.ndim - 1)), cells]
+
+    def home(self, worlds: np.ndarray, here: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Exact (expected steps, expected energy) home of every drone of ``worlds``."""
+        n = here.shape[1]
+        wi = np.repeat(worlds, n)
+        sl = np.tile(np.arange(n), len(worlds))
+        cells = here[worlds].reshape(-1)
+        steps = self.values("steps", wi, sl, cells).reshape(len(worlds), n)
+        energy = self.values("energy", wi, sl, cells).reshape(len(worlds), n)
+        return steps, energy
+
+    # ------------------------------------------------------------------ decisions
+
+    def must_return(
+        self,
+        env: VecDroneDeliveryEnv,
+        here: np.ndarray,
+        ask: np.ndarray,
+        safety: float,
+        margin: float,
+    ) -> np.ndarray:
+        """:func:`ceda.policies.schedulers.must_return` for the drones in ``ask`` (bool[B,
+        N]; False elsewhere): the exact fields are read only where bounds cannot tell."""
+        s, horizon = env.state, env.cfg.horizon
+        b, n = here.shape
+        ask = ask & ~s.landed
+        out = np.zeros((b, n), bool)
+        if not ask.any():
+            return out
+        t = s.t[:, None]
+        battery = s.battery
+        exact = ask.copy()
+        if safety >= 0.0:  # the formula is then monotone in the costs
+            hop = self._graphs.hop[self.gidx[:, None], np.arange(n)[None, :], here]
+            reach = hop < UNREACHABLE
+            hops = hop.astype(np.float64)
+            lo, hi = 1.0 - _SLACK, 1.0 + _SLACK
+            s_lo = hops * self._w_steps[:, :1] * lo
+            s_hi = hops * self._w_steps[:, 1:] * hi
+            e_lo = hops * self._w_energy[:, :1] * lo
+            e_hi = hops * self._w_energy[:, 1:] * hi
+            sure = (battery <= safety * e_lo + margin) | (t + safety * s_lo + 2 >= horizon)
+            never = (battery > safety * e_hi + margin) & (t + safety * s_hi + 2 < horizon)
+            out = ask & reach & sure
+            exact = ask & ~(reach & (sure | never))
+        if exact.any():
+            worlds = np.flatnonzero(exact.any(axis=1))
+            steps, energy = self.home(worlds, here)
+            reserve = safety * energy + margin
+            late = t[worlds] + safety * steps + 2 >= horizon
+            out[worlds] |= exact[worlds] & ((battery[worlds] <= reserve) | late)
+        return out
+
+    def next_cells(self, here: np.ndarray, act: np.ndarray, nbr: np.ndarray) -> np.ndarray:
+        """Where each drone ends if its move succeeds (its cell for LAND or a blocked
+        move); ``nbr``: the neighbours of ``here``, ``[..., 4]``."""
+        step = np.take_along_axis(nbr, np.minimum(act, 3)[..., None], axis=-1)[..., 0]
+        nxt = np.where(act < _LAND, step, here)
+        return np.where(nxt < self.c, nxt, here)
+
+    def neighbours(self, here: np.ndarray) -> np.ndarray:
+        return self._graphs.neighbors[self.gidx[:, None], here]  # [B, N, 4]
+
+    def drive(
+        self,
+        here: np.ndarray,
+        slot: np.ndarray,
+        cell: np.ndarray,
+        hover: np.ndarray,
+        airborne: np.ndarray,
+        nbr: np.ndarray,
+    ) -> np.ndarray:
+        """:func:`ceda.policies.schedulers.drive` for every world: the first move of the
+        hazard-aware path to each drone's target (``slot`` in the field store, ``cell``
+        flat; LAND on arrival), hovering by the own zone where ``hover`` (the target is
+        then the own zone), then giving way."""
+        b, n = here.shape
+        act = np.full((b, n), _LAND, np.int64)
+        fly = ~hover & (here != cell)
+        if fly.any():
+            wi, di = np.nonzero(fly)
+            cells = nbr[wi, di]  # [K, 4]
+            total = self.enter[wi[:, None], cells] + self.values("steps", wi, slot[wi, di], cells)
+            move = np.argmin(total, axis=1)
+            ok = np.isfinite(total[np.arange(len(wi)), move])
+            act[wi, di] = np.where(ok, move, _LAND)
+        away = hover & (here != cell)
+        if away.any():
+            wi, di = np.nonzero(away)
+            move = self._graphs.hover[self.gidx[wi], di, here[wi, di]]
+            act[wi, di] = np.where(move >= 0, move, _LAND)
+        home = hover & (here == cell)
+        if home.any():  # step off the zone onto a cell no other drone is on, then back
+            wi, di = np.nonzero(home)
+            cells = nbr[wi, di]  # [K, 4]
+            others = np.arange(n)[None, :] != di[:, None]  # [K, N]
+            taken = ((cells[:, :, None] == here[wi][:, None, :]) & others[:, None, :]).any(2)
+            free = (cells < self.c) & ~taken
+            act[wi, di] = np.where(free.any(axis=1), np.argmax(free, axis=1), _LAND)
+        return self._give_way(here, slot, act, airborne, nbr)
+
+    def _give_way(
+        self,
+        here: np.ndarray,
+        slot: np.ndarray,
+        act: np.ndarray,
+        airborne: np.ndarray,
+        nbr: np.ndarray,
+    ) -> np.ndarray:
+        """Where two airborne drones would meet in a cell or swap, the later one takes its
+        cheapest move that clashes with nobody (``schedulers._avoid_drones``)."""
+        n = here.shape[1]
+        ids = np.arange(n)
+        for j in range(1, n):
+            ask = airborne[:, j] & (act[:, j] != _LAND)
+            if not ask.any():
+                continue
+            nxt = self.next_cells(here, act, nbr)
+            others = airborne & (ids != j)
+            ask &= _clashes(nxt[:, j, None], nxt, here, here[:, j], others)[:, 0]
+            if not ask.any():
+                continue
+            wi = np.flatnonzero(ask)
+            cells = nbr[wi, j]
+            ok = (cells < self.c) & ~_clashes(cells, nxt[wi], here[wi], here[wi, j], others[wi])
+            best, has = self._cheapest(wi, slot[wi, j], cells, ok)
+            act[wi[has], j] = best[has]
+        return act
+
+    def separate(
+        self,
+        here: np.ndarray,
+        slot: np.ndarray,
+        act: np.ndarray,
+        airborne: np.ndarray,
+        nbr: np.ndarray,
+    ) -> np.ndarray:
+        """The target executor's separation rule (:func:`ceda.agents.actions.separate`'s
+        contract): no airborne drone moves into another's cell, nor into a cell an
+        earlier drone moves into; a drone breaking it takes its cheapest move that keeps
+        it, or stays put (LAND)."""
+        n = here.shape[1]
+        act = act.copy()
+        nxt = self.next_cells(here, act, nbr)
+        ids = np.arange(n)
+        for j in range(n):
+            others = airborne & (ids != j)
+            earlier = others & (ids < j)
+            ask = airborne[:, j] & _banned(nxt[:, j, None], here, nxt, others, earlier)[:, 0]
+            if not ask.any():
+                continue
+            wi = np.flatnonzero(ask)
+            cells = nbr[wi, j]
+            ok = (cells < self.c) & ~_banned(cells, here[wi], nxt[wi], others[wi], earlier[wi])
+            best, has = self._cheapest(wi, slot[wi, j], cells, ok)
+            act[wi, j] = np.where(has, best, _LAND)
+            nxt[wi, j] = self.next_cells(here[wi, j], act[wi, j], cells)
+        return act
+
+    def _cheapest(
+        self, wi: np.ndarray, slot: np.ndarray, cells: np.ndarray, ok: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Of the allowed moves ``ok [K, 4]``, the one with the least ``enter + field``
+        (ties: the first; all infinite: the first allowed), as ``min((cost, k))`` does."""
+        has = ok.any(axis=1)
+        best = np.zeros(len(wi), np.int64)
+        if has.any():
+            k = np.flatnonzero(has)
+            c = np.where(ok[k], cells[k], 0)
+            cost = self.enter[wi[k, None], c] + self.values("steps", wi[k], slot[k], c)
+            cost = np.where(ok[k], cost, np.inf)
+            pick = np.argmin(cost, axis=1)
+            none = ~np.isfinite(cost[np.arange(len(k)), pick])
+            best[k] = np.where(none, np.argmax(ok[k], axis=1), pick)
+        return best, has
+
+
+def _clashes(
+    cells: np.ndarray, nxt: np.ndarray, here: np.ndarray, here_j: np.ndarray, others: np.ndarray
+) -> np.ndarray:
+    """``bool[K, C]``: would drone j in ``cells[k, c]`` meet another airborne drone there,
+    or swap with one (that drone stays in its cell and moves into j's)?"""
+    hit = cells[:, :, None] == nxt[:, None, :]
+    hit |= (cells[:, :, None] == here[:, None, :]) & (nxt == here_j[:, None])[:, None, :]
+    return (hit & others[:, None, :]).any(axis=2)
+
+
+def _banned(
+    cells: np.ndarray, here: np.ndarray, nxt: np.ndarray, others: np.ndarray, earlier: np.ndarray
+) -> np.ndarray:
+    """``bool[K, C]``: is ``cells[k, c]`` another airborne drone's cell, or the cell an
+    earlier one moves into?"""
+    hit = (cells[:, :, None] == here[:, None, :]) & others[:, None, :]
+    hit |= (cells[:, :, None] == nxt[:, None, :]) & earlier[:, None, :]
+    return hit.any(axis=2)
