@@ -2,7 +2,9 @@
 
 Reports environment steps per second (one step of one world = one env-step) as the
 median and spread over repeats, for the batched core at several batch sizes and for the
-PettingZoo loop at B = 1, measured in the same run so their ratio is fair.
+PettingZoo loop at B = 1, measured in the same run so their ratio is fair; the
+``follower`` section times the batched path follower against the per-world one it
+replaced (:mod:`ceda.policies.follower_reference`), interleaved in one process.
 """
 
 from __future__ import annotations
@@ -123,6 +125,89 @@ def bench_policies(quick: bool, repeats: int) -> list[dict[str, Any]]:
     return rows
 
 
+FOLLOWER_KINDS = ("targets", "smart_edf", "smart_nnpw")
+FOLLOWER_IMPLS = ("per-world", "batched")
+
+
+def _follower(kind: str, impl: str, env: Any) -> Any:
+    """The target executor or a smart scheduler, per-world (before issue 16) or batched."""
+    from ceda.agents.actions import TargetActions
+    from ceda.policies import follower_reference as ref
+    from ceda.policies.schedulers import SmartScheduler
+
+    low = env.cfg.low_battery / env.cfg.battery_capacity
+    if kind == "targets":
+        return (ref.RefTargetActions if impl == "per-world" else TargetActions)(env.layout, low)
+    rule = kind.removeprefix("smart_")
+    return ref.RefSmartScheduler(rule) if impl == "per-world" else SmartScheduler(rule)
+
+
+def follower_run(kind: str, impl: str, b: int, steps: int, cfg: EnvConfig) -> tuple[float, float]:
+    """(follower, follower + env.step) world-steps/s over ``steps`` batched steps of ``b``
+    worlds seeded 0..b-1; finished worlds restart with the next seeds, as in evaluation.
+    The target executor flies uniform random legal choices held by a DecisionClock(25),
+    like the trainer's and ``random_targets``; both implementations see the same states."""
+    from ceda.agents.actions import DecisionClock
+    from ceda.env.core import VecDroneDeliveryEnv
+
+    env = VecDroneDeliveryEnv(b, cfg, seed=list(range(b)), autoreset=False)
+    ctl = _follower(kind, impl, env)
+    ctl.reset(env)
+    clock, rng = DecisionClock(25), np.random.default_rng(0)
+    obs, next_seed, t_follow, t_env = env.observations, b, 0.0, 0.0
+    for _ in range(steps):
+        if kind == "targets":
+            legal = ctl.legal(obs)
+            choice = clock.hold(
+                clock.due(legal), np.where(legal, rng.random(legal.shape), -1.0).argmax(-1)
+            )
+            t0 = time.perf_counter()
+            moves = ctl.to_moves(choice, env)
+        else:
+            t0 = time.perf_counter()
+            moves = ctl.act(obs, env)
+        t1 = time.perf_counter()
+        res = env.step(moves)
+        t_follow, t_env = t_follow + t1 - t0, t_env + time.perf_counter() - t1
+        obs = res.obs
+        done = np.flatnonzero(res.info["episode_done"])
+        if len(done):
+            obs = env.reset_worlds(done, list(range(next_seed, next_seed + len(done))))
+            next_seed += len(done)
+            ctl.reset(env, done)
+            clock.reset(done)
+    return b * steps / t_follow, b * steps / (t_follow + t_env)
+
+
+def bench_follower(quick: bool, repeats: int) -> list[dict[str, Any]]:
+    """World-steps/s of the path follower, per-world vs batched, at B = 1, 16, 64 on the
+    baseline world: the follower alone (time inside ``to_moves`` / ``act``) and with the
+    world's step (collection without the network). The two implementations alternate
+    (A B B A ...) so load on the machine hits both alike; each pair of runs makes the same
+    decisions (``tests/test_follower_batched.py``)."""
+    cfg = EnvConfig()
+    rows = []
+    for kind in FOLLOWER_KINDS:  # warm the process-wide caches (maps' BFS fields) first
+        for impl in FOLLOWER_IMPLS:
+            follower_run(kind, impl, 2, 5, cfg)
+    for b in (1, 16, 64):
+        # enough steps for several hazard refreshes (every 30 steps), when fields rebuild
+        steps = {1: 300, 16: 90, 64: 60}[b] if quick else {1: 800, 16: 240, 64: 150}[b]
+        for kind in FOLLOWER_KINDS:
+            rates: dict[str, list[tuple[float, float]]] = {i: [] for i in FOLLOWER_IMPLS}
+            for r in range(repeats):
+                for impl in FOLLOWER_IMPLS if r % 2 == 0 else FOLLOWER_IMPLS[::-1]:
+                    rates[impl].append(follower_run(kind, impl, b, steps, cfg))
+            for part, what in ((0, "follower"), (1, "follower + env step")):
+                base = statistics.median(x[part] for x in rates["per-world"])
+                for impl in FOLLOWER_IMPLS:
+                    row = _row(f"{what} {kind} B={b} {impl}", [x[part] for x in rates[impl]])
+                    row["unit"] = "world-steps/s"
+                    row["speedup_vs_per_world"] = row["median"] / base
+                    rows.append(row)
+    return rows
+
+
 def bench_training(quick: bool, repeats: int) -> list[dict[str, Any]]:
     """Replay sampling, gradient updates and end-to-end training steps of both presets on
     the baseline world, and the memory of a full paper-sized replay buffer."""
@@ -228,13 +313,15 @@ def bench_evaluation(quick: bool) -> list[dict[str, Any]]:
 def run_suite(
     quick: bool = False, json_path: Path | None = None, sections: tuple[str, ...] = ()
 ) -> dict[str, Any]:
-    """Every section (env, policies, training, evaluation) or the ones named."""
-    chosen = sections or ("env", "policies", "training", "evaluation")
+    """Every section (env, follower, policies, training, evaluation) or the ones named."""
+    chosen = sections or ("env", "follower", "policies", "training", "evaluation")
     repeats = 3 if quick else 5
     result: dict[str, Any] = {"machine": _machine(), "quick": quick, "sections": {}}
     for section in chosen:
         if section == "env":
             rows = run_env_benchmark(quick)["rows"]
+        elif section == "follower":
+            rows = bench_follower(quick, repeats)
         elif section == "policies":
             rows = bench_policies(quick, repeats)
         elif section == "training":
@@ -243,8 +330,8 @@ def run_suite(
             rows = bench_evaluation(quick)
         else:
             raise ValueError(
-                f"benchmark section {section!r} is unknown: choose env, policies, training, "
-                "evaluation"
+                f"benchmark section {section!r} is unknown: choose env, follower, policies, "
+                "training, evaluation"
             )
         result["sections"][section] = rows
         if section != "env":
@@ -257,9 +344,10 @@ def run_suite(
 def _print(rows: list[dict[str, Any]]) -> None:
     print(f"{'benchmark':<48}{'median':>12}{'min':>12}{'max':>12}  unit")
     for r in rows:
+        ratio = r.get("speedup_vs_per_world")
         print(
             f"{r['name']:<48}{r['median']:>12.1f}{r['min']:>12.1f}{r['max']:>12.1f}  "
-            f"{r.get('unit', '')}"
+            f"{r.get('unit', '')}" + (f"  x{ratio:.1f}" if ratio is not None else "")
         )
 
 

@@ -1,15 +1,15 @@
 """The batched path follower against the per-world one it replaced, action for action.
 
-``RefSmartScheduler`` and ``RefTargetActions`` below are the smart baselines and the
-target executor as they were before issue 16 (part 4): one world at a time in Python,
-each world's fields in a :class:`CostField` rebuilt when its hazards move, the give-way,
-hovering and separation rules as loops over drones. The batched
+The reference (:mod:`ceda.policies.follower_reference`, frozen) is the smart baselines
+and the target executor as they were before issue 16 (part 4): one world at a time in
+Python, each world's fields in a :class:`CostField` rebuilt when its hazards move, the
+give-way, hovering and separation rules as loops over drones. The batched
 :class:`~ceda.policies.follower.BatchedFollower` behind ``SmartScheduler`` and
 ``TargetActions`` must choose the same move for every drone of every world at every step,
 on the same states: both run side by side on one world that steps with the moves, worlds
 restart at different times, and the corners are counted so a test fails if its worlds
 stop reaching them (give-way, separation, stepping off the zone, battery and horizon
-returns, "land" flown as "wait", blocked and failed moves).
+returns, "land" flown as "wait", failed moves).
 """
 
 from __future__ import annotations
@@ -25,274 +25,15 @@ from ceda import EnvConfig
 from ceda.agents.actions import DecisionClock, TargetActions
 from ceda.env import VecDroneDeliveryEnv
 from ceda.env.types import Action, PatientStatus
-from ceda.planning.hazard import CostField, energy_field, step_field
+from ceda.planning.hazard import energy_field, step_field
+from ceda.policies import follower_reference as reference
 from ceda.policies import make_policy
 from ceda.policies.follower import BatchedFollower
-from ceda.policies.schedulers import MARGIN, SAFETY, SmartScheduler
+from ceda.policies.follower_reference import RefSmartScheduler, RefTargetActions
+from ceda.policies.schedulers import SmartScheduler
 from tests.conftest import clear_patients, place_patient, quiet_config, set_drones, set_zone
 
 LAND = int(Action.LAND)
-HITS: Counter[str] = Counter()  # corners the reference reached (see the module docstring)
-
-# ---------------------------------------------------------------------------- reference
-
-
-class RefFieldCache:
-    def __init__(self) -> None:
-        self._fields: dict[int, tuple[bytes, CostField, CostField]] = {}
-
-    def forget(self, worlds=None) -> None:
-        if worlds is None:
-            self._fields.clear()
-        else:
-            for w in worlds:
-                self._fields.pop(int(w), None)
-
-    def get(self, env, e):
-        s, cfg = env.state, env.cfg
-        p, h, w = cfg.view_radius, cfg.height, cfg.width
-        wind = s.wind[e, p : p + h, p : p + w]
-        signal = s.signal[e, p : p + h, p : p + w]
-        stamp = wind.tobytes() + signal.tobytes() + np.int64(id(env.graphs[e])).tobytes()
-        cached = self._fields.get(e)
-        if cached is None or cached[0] != stamp:
-            g = env.graphs[e]
-            steps = step_field(g, wind, signal, cfg.p_wind, cfg.p_fail)
-            energy = energy_field(
-                g, wind, signal, cfg.p_wind, cfg.p_fail, cfg.drain_base, cfg.drain_wind
-            )
-            cached = (stamp, steps, energy)
-            self._fields[e] = cached
-        return cached[1], cached[2]
-
-
-def ref_home_costs(steps_f, energy_f, zone_cells, here):
-    n = len(here)
-    return (
-        steps_f.fields(zone_cells)[np.arange(n), here],
-        energy_f.fields(zone_cells)[np.arange(n), here],
-    )
-
-
-def ref_must_return(env, e, home_steps, home_energy, safety, margin):
-    s = env.state
-    reserve = safety * home_energy + margin
-    late = s.t[e] + safety * home_steps + 2 >= env.cfg.horizon
-    out = ~s.landed[e] & ((s.battery[e] <= reserve) | late)
-    HITS["return_battery"] += int((~s.landed[e] & (s.battery[e] <= reserve) & ~late).sum())
-    HITS["return_late"] += int((~s.landed[e] & late).sum())
-    return out
-
-
-def ref_next_cells(env, e, here, act):
-    nbr = env.graphs[e].neighbors[here]
-    moving = act < LAND
-    nxt = np.where(moving, nbr[np.arange(len(here)), np.minimum(act, 3)], here)
-    return np.where(nxt < env.graphs[e].size, nxt, here)
-
-
-def ref_drive(env, e, field, here, target, hover, airborne):
-    moves = field.first_moves(here, target)
-    act = np.where(moves >= 0, moves, LAND)
-    HITS["no_path"] += int(((moves < 0) & (here != target) & ~hover).sum())
-    for i in np.flatnonzero(hover):
-        act[i] = ref_hover(env, e, i, here[i], target[i])
-    return ref_avoid_drones(env, e, field, here, target, act, airborne)
-
-
-def ref_avoid_drones(env, e, field, here, target, act, airborne):
-    act = act.copy()
-    n = len(here)
-    graph = env.graphs[e]
-    for j in range(1, n):
-        if not airborne[j] or act[j] == LAND:
-            continue
-        nxt = ref_next_cells(env, e, here, act)
-        others = [i for i in range(n) if i != j and airborne[i]]
-
-        def clashes(cell, j=j, nxt=nxt, others=others) -> bool:
-            return any(cell == nxt[i] or (cell == here[i] and nxt[i] == here[j]) for i in others)
-
-        if not clashes(int(nxt[j])):
-            continue
-        f = field.fields(np.array([target[j]]))[0]
-        options = []
-        for k, cell in enumerate(graph.neighbors[here[j]]):
-            if cell < graph.size and not clashes(int(cell)):
-                options.append((field.enter[cell] + f[cell], k))
-        if options:
-            HITS["give_way"] += 1
-            act[j] = min(options)[1]
-    return act
-
-
-def ref_hover(env, e, i, here, zone):
-    graph = env.graphs[e]
-    if here != zone:
-        move = int(graph.first_moves(np.array([here]), np.array([zone]))[0])
-        return move if move >= 0 else LAND
-    HITS["step_off"] += 1
-    nbr = graph.neighbors[here]
-    other = env.state.pos[e][np.arange(env.num_drones) != i]
-    taken = set((other[:, 1] * env.cfg.width + other[:, 0]).tolist())
-    options = [k for k, cell in enumerate(nbr) if cell < graph.size and int(cell) not in taken]
-    return options[0] if options else LAND
-
-
-def ref_separate(env, e, field, here, target, act, airborne):
-    act = act.copy()
-    graph = env.graphs[e]
-    nxt = ref_next_cells(env, e, here, act)
-    for j in np.flatnonzero(airborne):
-        others = [i for i in np.flatnonzero(airborne) if i != j]
-        banned = {int(here[i]) for i in others} | {int(nxt[i]) for i in others if i < j}
-        if int(nxt[j]) not in banned:
-            continue
-        HITS["separate"] += 1
-        f = field.fields(np.array([target[j]]))[0]
-        options = [
-            (field.enter[cell] + f[cell], k)
-            for k, cell in enumerate(graph.neighbors[here[j]])
-            if cell < graph.size and int(cell) not in banned
-        ]
-        act[j] = min(options)[1] if options else LAND
-        nxt[j] = ref_next_cells(env, e, here[j : j + 1], act[j : j + 1])[0]
-    return act
-
-
-def ref_priority(rule, cost, timer, weight):
-    big = 1e6
-    if rule == "edf":
-        return timer[None, :] * big + cost
-    if rule == "nnpw":
-        return -weight[None, :] / (cost + 1.0)
-    if rule == "slf":
-        lax = timer - np.min(cost, axis=0, initial=np.inf)
-        order = np.where(lax >= 0, lax, big - lax)
-        return order[None, :] * big + cost
-    return -weight[None, :] * big * big + timer[None, :] * big + cost
-
-
-def ref_greedy_claims(key):
-    key = key.astype(np.float64, copy=True)
-    out = np.full(key.shape[0], -1, dtype=np.int64)
-    for _ in range(min(key.shape)):
-        flat = int(np.argmin(key))
-        i, p = divmod(flat, key.shape[1])
-        if not np.isfinite(key[i, p]):
-            break
-        out[i] = p
-        key[i, :] = np.inf
-        key[:, p] = np.inf
-    return out
-
-
-class RefSmartScheduler:
-    def __init__(self, rule: str) -> None:
-        self.rule, self.safety, self.margin = rule, SAFETY, MARGIN
-        self._fields = RefFieldCache()
-        self._returning = np.zeros((0, 0), dtype=bool)
-        self._claims = np.zeros((0, 0), dtype=np.int64)
-        self._events: dict[int, bytes] = {}
-
-    def reset(self, env, worlds=None) -> None:
-        if worlds is None or self._returning.shape != (env.num_envs, env.num_drones):
-            self._returning = np.zeros((env.num_envs, env.num_drones), dtype=bool)
-            self._claims = np.full((env.num_envs, env.num_drones), -1, dtype=np.int64)
-            self._fields.forget()
-            self._events.clear()
-        else:
-            self._returning[worlds] = False
-            self._claims[worlds] = -1
-            self._fields.forget(worlds)
-            for w in worlds:
-                self._events.pop(int(w), None)
-
-    def act(self, obs, env):
-        s, cfg = env.state, env.cfg
-        b, n = s.pos.shape[:2]
-        if self._returning.shape != (b, n):
-            self.reset(env)
-        w = cfg.width
-        actions = np.full((b, n), LAND, dtype=np.int64)
-        zone_cells = env.zones[:, 1] * w + env.zones[:, 0]
-        for e in range(b):
-            steps_f, energy_f = self._fields.get(env, e)
-            here = s.pos[e, :, 1] * w + s.pos[e, :, 0]
-            airborne = ~s.landed[e]
-            home_steps, home_energy = ref_home_costs(steps_f, energy_f, zone_cells, here)
-            self._returning[e] |= ref_must_return(
-                env, e, home_steps, home_energy, self.safety, self.margin
-            )
-            target = zone_cells.copy()
-            active = np.flatnonzero(s.status[e] == PatientStatus.ACTIVE)
-            free = airborne & ~self._returning[e]
-            event = s.status[e].tobytes() + self._returning[e].tobytes()
-            keep = self._events.get(e) == event
-            self._events[e] = event
-            claimed = np.full(n, -1)
-            if keep:
-                claimed = np.where(free, self._claims[e], -1)
-            elif active.size and free.any():
-                cells = s.roster.cell[e, active]
-                pc = cells[:, 1] * w + cells[:, 0]
-                cost = steps_f.fields(pc)[:, here].T
-                go = energy_f.fields(pc)[:, here].T
-                back = energy_f.fields(zone_cells)[:, pc]
-                feasible = (
-                    free[:, None]
-                    & np.isfinite(cost)
-                    & (go + self.safety * back + self.margin < s.battery[e][:, None])
-                    & (s.t[e] + cost + self.safety * home_steps.max() < cfg.horizon)
-                )
-                key = ref_priority(self.rule, cost, s.timer[e, active], s.weight[e, active])
-                column = ref_greedy_claims(np.where(feasible, key, np.inf))
-                claimed = np.where(column >= 0, active[np.maximum(column, 0)], -1)
-            self._claims[e] = claimed
-            has = claimed >= 0
-            cells = s.roster.cell[e, claimed[has]]
-            target[has] = cells[:, 1] * w + cells[:, 0]
-            pending = (s.status[e] == PatientStatus.PENDING).any()
-            idle = free & (claimed < 0) & (pending | (active.size > 0))
-            actions[e] = ref_drive(env, e, steps_f, here, target, idle, airborne)
-        return actions
-
-
-class RefTargetActions(TargetActions):
-    """The target executor's per-world ``to_moves`` (legality is shared)."""
-
-    def __init__(self, layout) -> None:
-        super().__init__(layout)
-        self._ref_fields = RefFieldCache()
-
-    def reset(self, env, worlds=None) -> None:
-        super().reset(env, worlds)
-        self._ref_fields.forget(worlds)
-
-    def to_moves(self, choice, env):
-        s, w = env.state, env.cfg.width
-        if self._returning.shape != s.landed.shape:
-            self.reset(env)
-        zone_cells = env.zones[:, 1] * w + env.zones[:, 0]
-        actions = np.empty_like(choice)
-        slot = np.minimum(choice, self.m - 1)
-        for e in range(choice.shape[0]):
-            steps_f, energy_f = self._ref_fields.get(env, e)
-            here = s.pos[e, :, 1] * w + s.pos[e, :, 0]
-            home_steps, home_energy = ref_home_costs(steps_f, energy_f, zone_cells, here)
-            self._returning[e] |= ref_must_return(env, e, home_steps, home_energy, SAFETY, MARGIN)
-            cells = s.roster.cell[e, slot[e]]
-            to_patient = (choice[e] < self.m) & (s.status[e, slot[e]] == PatientStatus.ACTIVE)
-            to_patient &= ~self._returning[e]
-            pending = bool((s.status[e] == PatientStatus.PENDING).any())
-            land = self._returning[e] | ((choice[e] == self.land) & ~pending)
-            HITS["land_waits"] += int(((choice[e] == self.land) & pending & ~land).sum())
-            target = np.where(to_patient, cells[:, 1] * w + cells[:, 0], zone_cells)
-            hover = ~to_patient & ~land
-            act = ref_drive(env, e, steps_f, here, target, hover, ~s.landed[e])
-            actions[e] = ref_separate(env, e, steps_f, here, target, act, ~s.landed[e])
-        return actions
-
 
 # ---------------------------------------------------------------------------- side by side
 
@@ -410,16 +151,17 @@ def test_the_other_rules_claim_as_before(rule):
                      8, rule, 120, seed=5)  # fmt: skip
 
 
-def test_the_side_by_side_runs_reach_every_corner():
-    # runs after the parametrized ones in file order; a fresh count keeps it independent
-    HITS.clear()
+def test_the_side_by_side_runs_reach_every_corner(monkeypatch):
+    monkeypatch.setattr(reference, "COUNT", True)
+    hits = reference.CORNERS
+    hits.clear()
     run_side_by_side(CONFIGS["low_battery"][0], 8, "targets", 160, seed=1)
     run_side_by_side(CONFIGS["n4_high_pfail"][0], 8, "targets_raw", 100, seed=2)
     run_side_by_side(CONFIGS["n4_high_pfail"][0], 8, "smart_edf", 100, seed=2)
     run_side_by_side(EnvConfig(**{**SMALL, "horizon": 40}), 8, "smart_nnpw", 60, seed=4)
     for corner in ("give_way", "separate", "step_off", "return_battery", "return_late",
                    "land_waits"):  # fmt: skip
-        assert HITS[corner] > 0, corner
+        assert hits[corner] > 0, corner
 
 
 @st.composite
