@@ -292,6 +292,10 @@ def test_cut_episode_returns_home_and_scores_the_world_as_it_stands():
     log, be = _fly(max_ticks=50)
     assert log.aborted is None and log.ticks == 50
     assert log.record["steps"] == 50
+    # the world did not land them (its episode was cut); the vehicles are down: both said
+    s = log.summary()
+    assert s["world_landed_all"] == 0.0 and s["vehicles_landed"] == 1.0
+    assert sorted(e["drone"] for e in log.events if e["event"] == "vehicle_down") == [0, 1]
     assert "return_home" in [e["event"] for e in log.events]
     home = GridFrame().cell_to_ne(np.array(EnvConfig().zones))
     for i, v in enumerate(be.vehicles):
@@ -322,6 +326,8 @@ def test_lost_telemetry_holds_then_lands_everything():
     assert min(lands) - max(holds) >= fc.hold_before_land_s - 1e-9
     be.advance_to(be.now() + 20.0)
     assert all(v.on_ground for v in be.vehicles)  # drone 1 obeyed although it went silent
+    # vehicle landings are reported from telemetry only: drone 1 said nothing any more
+    assert log.vehicles_down == [True, None] and log.summary()["vehicles_landed"] == 0.5
     assert log.record is not None and log.record["steps"] < 800
 
 
@@ -362,9 +368,12 @@ def test_cancellation_lands_both_before_it_propagates():
 
     with pytest.raises(asyncio.CancelledError):
         asyncio.run(main())
-    assert all(v.mode == FlightMode.LAND for v in be.vehicles)
-    be.advance_to(be.now() + 15.0)
+    # the landing was acknowledged, and the coordinator waited for the vehicles to be down
+    log = co.log
+    assert log is not None and log.land_acked == {0: True, 1: True}
     assert all(v.on_ground and not v.armed for v in be.vehicles)
+    assert log.vehicles_down == [True, True]
+    assert sorted(e["drone"] for e in log.events if e["event"] == "vehicle_down") == [0, 1]
 
 
 def test_flight_config_names_bad_values():

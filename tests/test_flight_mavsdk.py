@@ -5,7 +5,13 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
+import signal
 import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -111,7 +117,9 @@ def test_two_test_vehicles_fly_a_short_episode_through_mavsdk(rig):
         cmds = _commands(v)
         for cmd in (CMD_COMPONENT_ARM_DISARM, CMD_NAV_TAKEOFF, CMD_DO_SET_MODE, CMD_NAV_LAND):
             assert cmd in cmds, (i, cmds)
-        assert v.modes[0] == "TAKEOFF" and "OFFBOARD" in v.modes and v.modes[-1] == "LAND"
+        # Hold before arming (PX4 may still be in its last user mode), then take off
+        assert v.modes[:2] == ["HOLD", "TAKEOFF"] and "OFFBOARD" in v.modes and "LAND" in v.modes
+        assert v.modes[-1] == "OFFBOARD"  # PX4: back to the last user mode after disarm
         assert not v.errors
         # setpoints streamed: no gap that PX4 would call an offboard loss (> 0.5 s here)
         times = np.array(v.setpoint_times)
@@ -177,7 +185,8 @@ def test_dead_vehicle_is_reported_and_the_other_lands(rig):
     failed = {(e["command"], e["drone"]) for e in log.events if e["event"] == "command_failed"}
     assert ("land", 0) in failed  # reported, not hidden
     assert CMD_NAV_LAND in _commands(rig.vehicles[1])
-    assert rig.vehicles[1].vehicle.mode.name == "LAND"
+    assert rig.vehicles[1].vehicle.on_ground and not rig.vehicles[1].vehicle.armed
+    assert log.vehicles_down == [None, True]  # nothing heard from drone 0: not claimed
 
 
 def test_cancellation_lands_both_test_vehicles(rig):
@@ -201,7 +210,47 @@ def test_cancellation_lands_both_test_vehicles(rig):
         asyncio.run(main())
     for v in rig.vehicles:
         assert CMD_NAV_LAND in _commands(v)
-        assert v.vehicle.mode.name == "LAND"
+        # it landed and disarmed (PX4 then shows its last user mode again)
+        assert v.vehicle.on_ground and not v.vehicle.armed
+
+
+def test_a_second_episode_arms_although_px4_went_back_to_offboard(rig):
+    fc = _flight(max_ticks=4)
+
+    async def main():
+        await rig.backend.connect()
+        co = Coordinator(rig.backend, make_policy("smart_edf"), rig.cfg, None, fc)
+        try:
+            first = await co.run_episode(0)
+            # PX4 1.16/1.17: after the landing and disarm it is back in OFFBOARD, and
+            # arming there without a setpoint stream is refused, with PX4's reason
+            await asyncio.sleep(0.5)
+            modes = [rig.backend.flight_mode(i) for i in range(2)]
+            refused = await rig.backend.arm(0)
+            second = await co.run_episode(1)
+            return first, modes, refused, second
+        finally:
+            await rig.backend.close()
+
+    first, modes, refused, second = asyncio.run(main())
+    assert first.aborted is None and modes == ["OFFBOARD", "OFFBOARD"]
+    assert refused[0] is False
+    assert "Arming denied: Resolve system health failures first" in refused[1]
+    assert second.aborted is None, second.aborted
+    for v in rig.vehicles:
+        # the second flight switched to Hold (AUTO.LOITER) before it armed
+        log = v.command_log()
+        holds = [c.t for c in log if c.command == CMD_DO_SET_MODE and c.params[1:3] == (4.0, 3.0)]
+        arms = [c.t for c in log if c.command == CMD_COMPONENT_ARM_DISARM and c.params[0] == 1]
+        accepted = [
+            c.t
+            for c in log
+            if c.command == CMD_COMPONENT_ARM_DISARM and c.params[0] == 1 and c.result == 0
+        ]
+        assert len(accepted) == 2 and any(h < accepted[1] for h in holds)
+        assert len(arms) >= 2
+        assert v.vehicle.on_ground and not v.vehicle.armed
+    assert second.vehicles_down == [True, True]
 
 
 @pytest.mark.slow
@@ -243,6 +292,63 @@ def test_fly_command_with_the_mavsdk_backend(tmp_path):
     assert result.exit_code == 0, result.output
     assert "hazard episode 1/1" in result.output
     assert (tmp_path / "flight.json").exists()
+
+
+def _servers_on(ports: list[int]) -> list[int]:
+    """pids of mavsdk_server processes serving one of these gRPC ports."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        serving = any(str(p).encode() in argv for p in ports)
+        if argv and argv[0].endswith(b"mavsdk_server") and serving:
+            pids.append(int(proc.name))
+    return pids
+
+
+@pytest.mark.slow
+def test_ctrl_c_to_the_process_group_lands_the_vehicles(tmp_path):
+    """A terminal's Ctrl-C is SIGINT to the whole foreground process group: ceda and
+    anything in its group. The landing must still reach the vehicles."""
+    r = Rig()
+    grpc = _free_port(socket.SOCK_STREAM)
+    cmd = [
+        sys.executable, "-m", "ceda.cli.main", "fly", "--backend", "mavsdk",
+        "--url", f"udpin://0.0.0.0:{r.ports[0]}", "--url", f"udpin://0.0.0.0:{r.ports[1]}",
+        "--grpc-port", str(grpc), "--speed-factor", str(SPEED), "--episodes", "1",
+        "--altitude", "2.5", "--telemetry-timeout", "2", "--policy", "smart_edf",
+        "--out", str(tmp_path),
+    ]  # fmt: skip
+    # its own session: the process group we signal is ceda's, not pytest's
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
+    )
+    try:
+        # wait until the closed loop runs: both vehicles in offboard for a while
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and proc.poll() is None:
+            if all(v.modes.count("OFFBOARD") and v.setpoints_received > 80 for v in r.vehicles):
+                break
+            time.sleep(0.1)
+        assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
+        assert _servers_on([grpc, grpc + 1]), "mavsdk_server not running"
+        os.killpg(os.getpgid(proc.pid), signal.SIGINT)  # what the terminal does
+        out, _ = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        r.close()
+    text = out.decode()
+    assert proc.returncode == 130, text
+    for v in r.vehicles:
+        assert CMD_NAV_LAND in _commands(v), text  # the landing reached the vehicle
+        assert v.vehicle.on_ground and not v.vehicle.armed
+    assert "drone 0 on the ground, disarmed" in text and "drone 1 on the ground" in text, text
+    assert not _servers_on([grpc, grpc + 1])  # and the servers were stopped afterwards
 
 
 def test_no_vehicle_is_a_clear_error_and_leaves_no_server(tmp_path):

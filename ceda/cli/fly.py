@@ -203,14 +203,15 @@ def register(app: typer.Typer) -> None:
                 line += f"; ABORTED: {s['aborted']}"
             typer.echo(line)
 
+        results: dict[str, Any] = {}
         try:
-            results = asyncio.run(
-                report.fly_conditions(be, pol, env_cfg, conds, flight, episodes, seed, progress)
+            asyncio.run(
+                report.fly_conditions(
+                    be, pol, env_cfg, conds, flight, episodes, seed, progress, results
+                )
             )
         except KeyboardInterrupt:
-            typer.secho(
-                "interrupted: every vehicle was commanded to land", fg=typer.colors.RED, err=True
-            )
+            typer.secho(_interrupted(results, env_cfg.num_drones), fg=typer.colors.RED, err=True)
             raise typer.Exit(130) from None
         except CedaError as exc:  # a flight that could not start (no vehicle, ...)
             typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
@@ -247,6 +248,26 @@ def register(app: typer.Typer) -> None:
             raise typer.Exit(1)
 
 
+def _interrupted(results: dict[str, Any], n: int) -> str:
+    """What Ctrl-C did: per vehicle, whether it acknowledged the landing command and
+    whether it was seen on the ground and disarmed (never claimed without its word)."""
+    logs = [log for logs in results.values() for log in logs]
+    if not logs:
+        return "interrupted before any vehicle flew"
+    log = logs[-1]
+    parts = []
+    for i in range(n):
+        acked = log.land_acked.get(i)
+        down = log.vehicles_down[i] if i < len(log.vehicles_down) else None
+        if down:
+            parts.append(f"drone {i} on the ground, disarmed")
+        elif acked:
+            parts.append(f"drone {i} acknowledged the landing (not seen on the ground yet)")
+        else:
+            parts.append(f"drone {i} did NOT acknowledge a landing command")
+    return "interrupted: " + "; ".join(parts)
+
+
 def _print_table(results: dict[str, Any], conds: list[Any]) -> None:
     from rich.table import Table
 
@@ -261,7 +282,8 @@ def _print_table(results: dict[str, Any], conds: list[Any]) -> None:
         ("collisions", "collisions", 2),
         ("tracking_mean_m", "track mean m", 2),
         ("tracking_max_m", "track max m", 2),
-        ("landed_all", "both landed", 2),
+        ("landed_all", "world: all landed", 2),
+        ("vehicles_landed", "vehicles down", 2),
         ("min_separation_m", "min sep m", 1),
     )
     table.add_column("condition", style="bold")

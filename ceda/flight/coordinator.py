@@ -163,7 +163,12 @@ class EpisodeLog:
     failsafes: list[dict[str, Any]] = field(default_factory=list)
     overruns: int = 0  # ticks whose work ran past the tick's end
     wait_ticks: int = 0  # ticks the world was held for the vehicles (sync_tolerance_m)
-    min_separation_m: float = math.inf
+    min_separation_m: float = math.inf  # closest 3-D approach of two flying vehicles
+    # physically on the ground and disarmed at the end (from telemetry; None: no word from
+    # it), as opposed to the world's landing (the SPEC §5 record's ``landed_all``)
+    vehicles_down: list[bool | None] = field(default_factory=list)
+    # the landing command was acknowledged by the vehicle (failsafe or normal landing)
+    land_acked: dict[int, bool] = field(default_factory=dict)
     wall_s: float = 0.0
     flight_s: float = 0.0  # backend-clock duration of the whole episode
 
@@ -199,6 +204,13 @@ class EpisodeLog:
             "min_separation_m": None
             if not math.isfinite(self.min_separation_m)
             else self.min_separation_m,
+            "world_landed_all": rec.get("landed_all"),
+            "vehicles_landed": (
+                None
+                if not self.vehicles_down
+                else sum(bool(d) for d in self.vehicles_down) / len(self.vehicles_down)
+            ),
+            "vehicles_down": list(self.vehicles_down),
             "ticks": self.ticks,
             "overruns": self.overruns,
             "wait_ticks": self.wait_ticks,
@@ -251,6 +263,7 @@ class Coordinator:
         self.home = np.asarray(self.env_config.zones, dtype=np.int64)
         self._log: EpisodeLog | None = None
         self._landing: set[int] = set()  # vehicles commanded to land
+        self._down: set[int] = set()  # vehicles seen on the ground and disarmed
         self._disarm_sent: set[int] = set()
         self._background: set[asyncio.Future[None]] = set()
 
@@ -285,6 +298,19 @@ class Coordinator:
     def _flying(self) -> list[int]:
         return [i for i in range(self.n) if i not in self._landing]
 
+    @property
+    def log(self) -> EpisodeLog | None:
+        """The episode being flown (or the last one): what an interrupted run has."""
+        return self._log
+
+    def _note_down(self, i: int, tel: Telemetry | None) -> bool:
+        """Log vehicle ``i``'s physical landing (on the ground and disarmed) once."""
+        down = tel is not None and tel.landed == LandedState.ON_GROUND and not tel.armed
+        if down and i not in self._down:
+            self._down.add(i)
+            self._event("vehicle_down", drone=i)
+        return down
+
     # ------------------------------------------------------------------ episode
 
     async def run_episode(self, seed: int) -> EpisodeLog:
@@ -293,6 +319,7 @@ class Coordinator:
         self._log = log
         self._landing = set()
         self._disarm_sent = set()
+        self._down = set()
         wall0 = time.perf_counter()
         env = VecDroneDeliveryEnv(1, self.env_config, seed=[seed], autoreset=False)
         self.policy.reset(env)
@@ -320,9 +347,17 @@ class Coordinator:
             if log.record is None:
                 # the world's episode did not end: score it as it stands (roster rule)
                 log.record = episode_record(self.env_config, env.state, 0)
+            log.vehicles_down = [self._down_now(i) for i in range(self.n)]
             log.wall_s = time.perf_counter() - wall0
             log.flight_s = self.backend.now() - t0
         return log
+
+    def _down_now(self, i: int) -> bool | None:
+        """Vehicle ``i`` on the ground and disarmed, by its latest fresh telemetry."""
+        tel = self.backend.telemetry(i)
+        if tel is None or self.backend.now() - tel.time > self.cfg.telemetry_timeout_s:
+            return True if i in self._down else None  # silent since: its last word stands
+        return self._note_down(i, tel)
 
     def _abort(self, reason: str, kind: str, **data: Any) -> None:
         assert self._log is not None
@@ -341,6 +376,7 @@ class Coordinator:
         self._event("arm")
 
         async def arm(i: int) -> None:
+            await self._hold_before_arming(i)
             end = self.backend.now() + self.cfg.arm_timeout_s
             why = ""
             while self.backend.now() <= end:
@@ -353,6 +389,17 @@ class Coordinator:
         for i in range(self.n):
             await self._wait(lambda i=i: self.backend.telemetry(i) is not None, 10.0, "telemetry")
         await asyncio.gather(*(arm(i) for i in range(self.n)))
+
+    async def _hold_before_arming(self, i: int) -> None:
+        """PX4 returns to its last user-selected mode after a disarm, OFFBOARD after an
+        offboard flight, and refuses to arm there without a setpoint stream: Hold first."""
+        tel = self.backend.telemetry(i)
+        if tel is None or tel.mode == "HOLD":
+            return
+        self._event("hold_before_arming", drone=i, mode=tel.mode)
+        await self.backend.hold(i)
+        with contextlib.suppress(FlightError):  # if it never says HOLD, arming says why
+            await self._wait(lambda: self._tel(i).mode == "HOLD", 5.0, "hold mode")
 
     async def _takeoff_all(self) -> None:
         alt = self.cfg.altitude_m
@@ -505,6 +552,8 @@ class Coordinator:
         self._landing.add(i)
         self._event("land", drone=i, reason=reason)
         await self.backend.land(i)
+        assert self._log is not None
+        self._log.land_acked[i] = True  # the backend returns once the vehicle accepted it
 
     def _disarm_landed(self, tels: list[Telemetry]) -> None:
         """Vehicles that landed and are still armed are disarmed (PX4 may beat us to it)."""
@@ -512,6 +561,9 @@ class Coordinator:
             if i in self._disarm_sent:
                 continue
             tel = tels[i]
+            if self._note_down(i, tel):
+                self._disarm_sent.add(i)
+                continue
             if tel.landed == LandedState.ON_GROUND:
                 self._disarm_sent.add(i)
                 if tel.armed:
@@ -574,6 +626,14 @@ class Coordinator:
                 raise
         self._event("down", drones=vehicles)
 
+    async def _wait_disarmed(self, vehicles: list[int]) -> None:
+        """Bounded wait until the telemetry shows ``vehicles`` disarmed (logging each)."""
+        end = self.backend.now() + 5.0
+        while self.backend.now() < end:
+            if all(self._note_down(i, self.backend.telemetry(i)) for i in vehicles):
+                return
+            await self.backend.sleep(self.cfg.poll_s)
+
     # ------------------------------------------------------------------ failsafes
 
     async def _best_effort(self, what: str, i: int, coro: Any) -> bool:
@@ -586,9 +646,13 @@ class Coordinator:
 
     async def _land_all(self) -> None:
         """Failsafe: every vehicle is commanded to land now."""
+        assert self._log is not None
         for i in range(self.n):
             self._landing.add(i)
+            if i in self._down:  # already on the ground and disarmed
+                continue
             ok = await self._best_effort("land", i, self.backend.land(i))
+            self._log.land_acked[i] = ok
             self._event("failsafe_land", drone=i, sent=ok)
         await self._settle_down()
 
@@ -618,6 +682,7 @@ class Coordinator:
                     for i, t in reporting:
                         if t.armed:
                             await self._best_effort("disarm", i, self.backend.disarm(i))
+                    await self._wait_disarmed([i for i, _ in reporting])
                     break
                 await self.backend.sleep(self.cfg.poll_s)
         except Exception as exc:

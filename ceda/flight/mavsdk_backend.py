@@ -13,6 +13,18 @@ commanded relative to each vehicle's ground reading taken before arming (PX4's l
 ``down`` reads 0.2–0.8 m on the ground). The backend clock is wall time times
 ``speed_factor`` (set it to ``PX4_SIM_SPEED_FACTOR`` when PX4 runs faster than real time).
 
+**Its own ``mavsdk_server`` processes.** MAVSDK-Python 3.x would start ``mavsdk_server``
+as a child in the caller's process group, where a terminal's Ctrl-C (SIGINT to the whole
+group) kills it together with ``ceda`` and no landing command can reach the vehicles any
+more. The backend therefore starts each server itself, in a session and process group of
+its own, connects ``System(mavsdk_server_address=...)`` to it, and stops it in
+:meth:`MavsdkBackend.close` (and at interpreter exit, whatever happens), after the
+landing commands went out.
+
+**Why a refusal happened.** PX4 answers a refused command with a bare ``COMMAND_DENIED``
+and says why in a STATUSTEXT ("Arming denied: Resolve system health failures first");
+the backend keeps each vehicle's recent status texts and puts them into the refusal.
+
 Frames (``frame``): ``lz`` — each vehicle booted on its own landing zone, so its local
 origin is that zone's centre; ``shared`` — all vehicles share one local frame and the
 grid origin is given in it; ``home`` — vehicle 0 booted on its landing zone and the others'
@@ -22,10 +34,14 @@ local origins are placed from their GPS home positions relative to vehicle 0's.
 from __future__ import annotations
 
 import asyncio
+import atexit
 import contextlib
+import subprocess
 import time
 import warnings
+from collections import deque
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from ceda.errors import CedaError
@@ -36,6 +52,53 @@ from ceda.flight.vehicle import LandedState
 FRAMES = ("lz", "shared", "home")
 DEFAULT_BASE_PORT = 14540
 DEFAULT_GRPC_PORT = 50051
+
+
+STATUS_TEXT_S = 3.0  # status texts this recent explain a refusal
+_SERVERS: set[subprocess.Popen[bytes]] = set()  # started here, stopped at exit at the latest
+
+
+def _stop_server(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=3.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=3.0)
+    _SERVERS.discard(proc)
+
+
+@atexit.register
+def _stop_all_servers() -> None:
+    for proc in list(_SERVERS):
+        with contextlib.suppress(Exception):
+            _stop_server(proc)
+
+
+def server_binary(mavsdk: Any) -> Path:
+    """The ``mavsdk_server`` bundled with MAVSDK-Python."""
+    path = Path(mavsdk.__file__).parent / "bin" / "mavsdk_server"
+    if not path.exists():
+        raise CedaError(
+            f"MAVSDK-Python has no bundled mavsdk_server at {path} (this platform's wheel "
+            "ships none): install one and put it there"
+        )
+    return path
+
+
+def start_server(binary: Path, grpc_port: int, url: str) -> subprocess.Popen[bytes]:
+    """``mavsdk_server -p PORT URL`` in a session (and so a process group) of its own: a
+    terminal's SIGINT to ceda's group does not reach it."""
+    proc = subprocess.Popen(
+        [str(binary), "-p", str(grpc_port), url],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    _SERVERS.add(proc)
+    return proc
 
 
 def default_urls(n: int, base_port: int = DEFAULT_BASE_PORT) -> list[str]:
@@ -111,6 +174,8 @@ class MavsdkBackend(FlightBackend):
             self.frames = [VehicleFrame(0.0, 0.0) for _ in range(n)]
         self._mavsdk: Any = None
         self._systems: list[Any] = []
+        self._servers: list[subprocess.Popen[bytes]] = []
+        self._texts: list[deque[tuple[float, str]]] = [deque(maxlen=20) for _ in range(n)]
         self._tasks: list[asyncio.Task[None]] = []
         self._pos: list[tuple[float, ...] | None] = [None] * n  # local n, e, d, vn, ve, vd
         self._pos_time = [float("-inf")] * n
@@ -137,8 +202,10 @@ class MavsdkBackend(FlightBackend):
             return
         self._mavsdk = import_mavsdk()
         System = self._mavsdk.System
+        binary = server_binary(self._mavsdk)
         for i, (url, port) in enumerate(zip(self.urls, self.grpc_ports)):
-            system = System(port=port)
+            self._servers.append(start_server(binary, port, url))
+            system = System(mavsdk_server_address="127.0.0.1", port=port)
             self._systems.append(system)
             try:
                 # mavsdk_server starts its gRPC server only once it has discovered a vehicle
@@ -194,7 +261,11 @@ class MavsdkBackend(FlightBackend):
             async for h in tel.home():
                 self._home[i] = (h.latitude_deg, h.longitude_deg)
 
-        for coro in (position(), landed(), armed(), mode(), home()):
+        async def texts() -> None:
+            async for st in tel.status_text():
+                self._texts[i].append((time.monotonic(), str(st.text)))
+
+        for coro in (position(), landed(), armed(), mode(), home(), texts()):
             self._tasks.append(asyncio.ensure_future(self._guard(coro)))
 
     @staticmethod
@@ -271,6 +342,17 @@ class MavsdkBackend(FlightBackend):
     def flight_mode(self, i: int) -> str:
         return self._mode[i]
 
+    def status_texts(self, i: int, within_s: float = STATUS_TEXT_S) -> list[str]:
+        """What vehicle ``i`` said (STATUSTEXT) in the last ``within_s`` wall seconds."""
+        now = time.monotonic()
+        return [text for t, text in self._texts[i] if now - t <= within_s]
+
+    async def _reason(self, i: int, exc: BaseException) -> str:
+        """A refusal with the vehicle's own explanation (its STATUSTEXT follows the ack)."""
+        await asyncio.sleep(0.2)
+        said = list(dict.fromkeys(self.status_texts(i)))  # each reason once, in order
+        return f"{exc}" + (f"; the vehicle says: {' | '.join(said)}" if said else "")
+
     # ---------------------------------------------------------------- commands
 
     async def _call(self, i: int, what: str, coro: Any) -> Any:
@@ -281,15 +363,15 @@ class MavsdkBackend(FlightBackend):
         except Exception as exc:
             if isinstance(exc, FlightError):
                 raise
-            raise FlightError(f"drone {i}: {what} failed ({exc})") from exc
+            raise FlightError(f"drone {i}: {what} failed ({await self._reason(i, exc)})") from exc
 
     async def arm(self, i: int) -> tuple[bool, str]:
         action_error = self._mavsdk.action.ActionError
         try:
             await asyncio.wait_for(self._systems[i].action.arm(), self.command_timeout_s)
             return True, "armed"
-        except action_error as exc:  # denied until PX4's pre-arm checks pass
-            return False, str(exc)
+        except action_error as exc:  # denied until PX4's pre-arm checks pass, and why
+            return False, await self._reason(i, exc)
         except asyncio.TimeoutError:
             return False, "arm not acknowledged"
 
@@ -344,10 +426,9 @@ class MavsdkBackend(FlightBackend):
             with contextlib.suppress(BaseException):
                 await task
         self._tasks.clear()
-        for system in self._systems:
-            stop = getattr(system, "_stop_mavsdk_server", None)
-            if stop is not None:  # the System started it; end it now, not at exit
-                with contextlib.suppress(Exception):
-                    stop()
         self._systems.clear()
+        for proc in self._servers:  # only now: every landing command has gone out
+            with contextlib.suppress(Exception):
+                _stop_server(proc)
+        self._servers.clear()
         self._connected = False

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 import platform
@@ -33,7 +34,8 @@ _AGGREGATED = (
     "delivered",
     "unserved",
     "unserved_w3",
-    "landed_all",
+    "landed_all",  # the world's: every drone did LAND on its own zone (SPEC §5)
+    "vehicles_landed",  # the vehicles': share physically on the ground and disarmed
     "invalid_landings",
     "obstacle_collisions",
     "drone_collisions",
@@ -56,13 +58,16 @@ async def fly_conditions(
     episodes: int,
     seed: int = 0,
     on_episode: Callable[[Condition, int, EpisodeLog], None] | None = None,
+    results: dict[str, list[EpisodeLog]] | None = None,
 ) -> dict[str, list[EpisodeLog]]:
     """Fly ``episodes`` episodes (seeds ``seed + i``) of every condition.
 
     The backend is connected once and closed at the end. An aborted episode (a failsafe)
-    ends the run: the vehicles were commanded down wherever they were.
+    ends the run: the vehicles were commanded down wherever they were. ``results`` (filled
+    as the run goes, the interrupted episode included) lets a caller report what an
+    interrupted run had done.
     """
-    results: dict[str, list[EpisodeLog]] = {}
+    results = {} if results is None else results
     try:
         await backend.connect()  # inside: a half-made connection is closed too
         for cond in conditions:
@@ -70,7 +75,12 @@ async def fly_conditions(
             logs: list[EpisodeLog] = []
             results[cond.name] = logs
             for i in range(episodes):
-                log = await coord.run_episode(seed + i)
+                try:
+                    log = await coord.run_episode(seed + i)
+                except (asyncio.CancelledError, KeyboardInterrupt):
+                    if coord.log is not None:
+                        logs.append(coord.log)  # interrupted: the landing is logged in it
+                    raise
                 logs.append(log)
                 if on_episode is not None:
                     on_episode(cond, i, log)

@@ -18,13 +18,17 @@ What it implements (PX4 v1.16 behaviour, simplified):
   state), SYS_STATUS (sensor health incl. the pre-arm bit, battery), BATTERY_STATUS,
   GPS_RAW_INT and HOME_POSITION at fixed rates (SET_MESSAGE_INTERVAL is honoured);
 * answers COMMAND_LONG / COMMAND_INT with COMMAND_ACK: ARM_DISARM (refused before the
-  pre-arm checks pass and in the air), NAV_TAKEOFF (MIS_TAKEOFF_ALT), NAV_LAND,
+  pre-arm checks pass, in the air, and in OFFBOARD without a live setpoint stream, each
+  refusal with PX4's reason in a STATUSTEXT), NAV_TAKEOFF (MIS_TAKEOFF_ALT), NAV_LAND,
   NAV_RETURN_TO_LAUNCH, DO_SET_MODE (offboard only while setpoints stream, as PX4),
   SET_MESSAGE_INTERVAL, REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES,
   GET_HOME_POSITION; anything else is acked ``UNSUPPORTED`` so MAVSDK never waits;
 * SET_MODE, SET_POSITION_TARGET_LOCAL_NED (position and velocity feed-forward, by
   ``type_mask``), the parameter protocol (read, list, set; PX4's float parameters),
   TIMESYNC and PING.
+* PX4 1.16/1.17's mode memory: after a landing and disarm it returns to the last
+  user-selected mode that allows arming (OFFBOARD after an offboard flight), so a second
+  flight must switch to Hold before it can arm (FIELD-NOTES);
 * fault injection for tests: :meth:`pause_telemetry` (only HEARTBEAT and acks go out)
   and :meth:`kill` (the process "dies": nothing is sent any more).
 
@@ -79,6 +83,7 @@ MAV_STATE_STANDBY, MAV_STATE_ACTIVE = 3, 4
 MAV_RESULT_ACCEPTED, MAV_RESULT_TEMPORARILY_REJECTED = 0, 1
 MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED, MAV_RESULT_FAILED = 2, 3, 4
 MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32 = 6, 9
+MAV_SEVERITY_CRITICAL, MAV_SEVERITY_INFO = 2, 6
 CMD_NAV_RETURN_TO_LAUNCH, CMD_NAV_LAND, CMD_NAV_TAKEOFF = 20, 21, 22
 CMD_DO_SET_MODE, CMD_COMPONENT_ARM_DISARM, CMD_GET_HOME_POSITION = 176, 400, 410
 CMD_SET_MESSAGE_INTERVAL, CMD_REQUEST_MESSAGE, CMD_REQUEST_CAPABILITIES = 511, 512, 520
@@ -215,6 +220,8 @@ class TestVehicle:
         self.gcs_seen = False
         self.received: Counter[str] = Counter()  # message types received (diagnostics)
         self.errors: list[str] = []  # messages the vehicle could not handle
+        self.status_texts: list[str] = []  # STATUSTEXTs it sent (refusal reasons)
+        self._text_id = 0
         self._rng = np.random.default_rng(self.cfg.seed)
         self._lock = threading.RLock()
         self._sock: socket.socket | None = None
@@ -532,10 +539,11 @@ class TestVehicle:
         if cmd == CMD_COMPONENT_ARM_DISARM:
             if params[0] >= 0.5:
                 ok, note = v.arm()
-                result = MAV_RESULT_ACCEPTED if ok else MAV_RESULT_DENIED
             else:
                 ok, note = v.disarm(force=params[1] == FORCE_DISARM_MAGIC)
-                result = MAV_RESULT_ACCEPTED if ok else MAV_RESULT_DENIED
+            result = MAV_RESULT_ACCEPTED if ok else MAV_RESULT_DENIED
+            if not ok:  # PX4 says why in a STATUSTEXT next to the bare COMMAND_ACK
+                self.status_text(note, MAV_SEVERITY_CRITICAL)
         elif cmd == CMD_NAV_TAKEOFF:
             height = self.params["MIS_TAKEOFF_ALT"][0]
             if math.isfinite(params[6]):  # an AMSL altitude was given
@@ -566,6 +574,20 @@ class TestVehicle:
         if result == MAV_RESULT_ACCEPTED and name is not None:
             self._send(name)  # the requested message follows its ack, as in PX4
         self.commands.append(CommandRecord(v.t, cmd, params, result, note))
+
+    def status_text(self, text: str, severity: int = MAV_SEVERITY_INFO) -> None:
+        """Send a STATUSTEXT (PX4's ``mavlink_log_*``), as PX4 does with its refusals."""
+        self.status_texts.append(text)
+        if self._dead or self._mav is None:
+            return
+        raw = text.encode("ascii", "replace")
+        if len(raw) < 50:
+            self._mav.statustext_send(severity, raw)
+            return
+        # MAVLink 2: longer texts go in 50-byte chunks with one id, ended by a short one
+        self._text_id = self._text_id % 0xFFFF + 1
+        for seq, k in enumerate(range(0, len(raw) + 1, 50)):
+            self._mav.statustext_send(severity, raw[k : k + 50], self._text_id, seq)
 
     def _set_interval(self, msg_id: int, interval_us: float) -> int:
         name = next((n for n, i in MSG_IDS.items() if i == msg_id), None)
