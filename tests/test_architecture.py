@@ -56,9 +56,9 @@ ALLOWED: dict[str, tuple[str, str]] = {
     ),
     "ceda.env.core.VecDroneDeliveryEnv.step": (
         "pending",
-        "kept as one hot path (SPEC §2's order top to bottom) by the lead's decision on "
-        "issue 17; split only with benchmarks/bench_env.py before/after, same process, "
-        "interleaved, recorded in docs/performance.md",
+        "one hot path, SPEC §2's order top to bottom; kept whole for now (the lead's call on "
+        "issue 17). benchmarks/step_split.py found no measurable cost in a seven-phase split "
+        "(docs/performance.md), so the core's owner may split it",
     ),
 }
 
