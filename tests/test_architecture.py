@@ -76,8 +76,8 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("bench", "cli"),
 )
 # Imports from a lower layer up into a higher one that are there on purpose, each inside a
-# function (so nothing higher loads when the lower module does). A new one fails the test;
-# one that disappears fails it too (delete the entry).
+# function (so nothing higher loads when the lower module does) unless listed in AT_IMPORT.
+# A new one fails the test; one that disappears fails it too (delete the entry).
 UPWARD: dict[tuple[str, str], str] = {
     ("ceda.policies.resolve", "ceda.agents.policy"): (
         "a checkpoint path typed after --policy becomes the trained CedaPolicy"
@@ -87,7 +87,13 @@ UPWARD: dict[tuple[str, str], str] = {
     ),
     ("ceda.experiments.jobs", "ceda.agents.config"): "the multi-seed `ceda train` job",
     ("ceda.experiments.jobs", "ceda.agents.train"): "the multi-seed `ceda train` job",
+    ("ceda.policies.follower_reference", "ceda.agents.actions"): (
+        "the frozen pre-batching follower subclasses TargetActions; only tests and "
+        "`ceda bench` import it (it would sit better above agents)"
+    ),
 }
+# upward imports that run when the lower module is imported (no circle, but a smell)
+AT_IMPORT = {("ceda.policies.follower_reference", "ceda.agents.actions")}
 
 
 # --------------------------------------------------------------------------- the source
@@ -257,10 +263,12 @@ def test_packages_follow_the_layers():
     )
     assert not gone, f"UPWARD entries no longer in the code, delete them: {gone}"
     at_import = import_graph(PACKAGE, in_functions=False)
-    eager = sorted((m, t) for m, t in UPWARD if t in at_import[m])
+    eager = sorted((m, t) for m, t in set(UPWARD) - AT_IMPORT if t in at_import[m])
     assert not eager, (
         f"upward imports that run at import time (move them into the function): {eager}"
     )
+    lazy_now = sorted((m, t) for m, t in AT_IMPORT if t not in at_import.get(m, set()))
+    assert not lazy_now, f"AT_IMPORT entries no longer at import time, delete them: {lazy_now}"
 
 
 def test_no_function_over_the_limit_outside_the_allowlist():
