@@ -147,7 +147,7 @@ class TargetActions:
         slot = np.minimum(choice, self.m - 1)
         # a slot whose patient is not active (never legal, but a caller may send it)
         # is flown as "wait": no drone parks on a served patient's cell
-        active = np.take_along_axis(s.status, slot, axis=1) == PatientStatus.ACTIVE
+        active = s.status[np.arange(b)[:, None], slot] == PatientStatus.ACTIVE
         to_patient = (choice < self.m) & active & ~self._returning
         # "land" while patients are still to come is flown as "wait" (the dispatcher
         # knows the roster's size, as the smart baselines do), unless forced home

@@ -32,6 +32,7 @@ from ceda.env.types import Action
 from ceda.planning.grid import UNREACHABLE, GridGraph
 
 if TYPE_CHECKING:
+    from ceda.config import EnvConfig
     from ceda.env.core import VecDroneDeliveryEnv
 
 _LAND = int(Action.LAND)
@@ -67,7 +68,7 @@ class _GraphTables:
         )
         order = marker.data.astype(np.int64) - 1
         self.src, self.dst = src[order], dst[order]
-        self.indices, self.indptr = marker.indices, marker.indptr
+        self.matrix = marker  # its data is each world's weights in turn
 
 
 class _GraphSet:
@@ -129,8 +130,9 @@ class _FieldStore:
             grow = max(k - len(self._free), old, 16)
             self.rows = np.concatenate([self.rows, np.zeros((grow, self.rows.shape[1]))])
             self._free.extend(range(old, old + grow))
-        out, self._free = self._free[-k:], self._free[:-k]
-        return np.asarray(out, np.int64)
+        out = np.asarray(self._free[-k:], np.int64)
+        del self._free[-k:]
+        return out
 
 
 class BatchedFollower:
@@ -162,21 +164,19 @@ class BatchedFollower:
             self._allocate(env, b, n, m, c)
         changed = self._stale.copy()
         self._stale[:] = False
-        graphs = env.graphs
-        mine = self._graph_of
+        graphs, mine = env.graphs, self._graph_of
         for e in range(b):
             if graphs[e] is not mine[e]:
                 changed[e] = True
-        p, h, w = cfg.view_radius, cfg.height, cfg.width
-        wind = s.wind[:, p : p + h, p : p + w]
-        signal = s.signal[:, p : p + h, p : p + w]
-        changed |= (wind != self._wind).any(axis=(1, 2))
-        changed |= (signal != self._signal).any(axis=(1, 2))
+        # the hazards: one comparison of the whole planes, world by world only if needed
+        for plane, seen in ((s.wind, self._wind), (s.signal, self._signal)):
+            if not np.array_equal(plane, seen):
+                changed |= (plane != seen).any(axis=(1, 2))
         if changed.any():
-            self._new_epoch(env, np.flatnonzero(changed), wind, signal)
-        cells = s.roster.cell[..., 1] * w + s.roster.cell[..., 0]
+            self._new_epoch(env, np.flatnonzero(changed))
+        cells = s.roster.cell[..., 1] * cfg.width + s.roster.cell[..., 0]
         moved = cells != self.slot_cells[:, n:]
-        if moved.any():  # hand-set patients (tests); a roster's cells are fixed otherwise
+        if moved.any():  # a roster's cells are fixed for its episode, unless set by hand
             wi, j = np.nonzero(moved)
             for store in (self._steps, self._energy):
                 store.release(wi, n + j)
@@ -186,61 +186,64 @@ class BatchedFollower:
         cfg = env.cfg
         self._shape = (b, n, m, c)
         self.c = c
+        self._cfg = cfg
         self.zone_cells = env.zones[:, 1] * cfg.width + env.zones[:, 0]
         self._graphs = _GraphSet(self.zone_cells)
         self.gidx = np.zeros(b, np.int64)
         self._graph_of: list[GridGraph | None] = [None] * b
         self._stale = np.ones(b, bool)
-        self._wind = np.zeros((b, cfg.height, cfg.width), bool)
-        self._signal = np.zeros((b, cfg.height, cfg.width), bool)
+        self._wind = np.zeros_like(env.state.wind)  # the padded planes last seen
+        self._signal = np.zeros_like(env.state.signal)
         self.slot_cells = np.full((b, n + m), -1, np.int64)
         self.slot_cells[:, :n] = self.zone_cells
-        # per world: leave and enter costs of both fields (enter with an inf sentinel, so
-        # a blocked neighbour never wins an argmin), and the bounds of the edge weights
+        # per world: the expected-steps field's leave and enter costs (enter with an inf
+        # sentinel, so a blocked neighbour never wins an argmin); energy weights are built
+        # only for the worlds that need an energy field
         self.enter = np.full((b, c + 1), np.inf)
         self._leave = np.zeros((b, c))
-        self._leave_e = np.zeros((b, c))
-        self._enter_e = np.zeros((b, c))
-        self._w_steps = np.zeros((b, 2))  # lightest, heaviest edge
-        self._w_energy = np.zeros((b, 2))
-        self._csr: dict[tuple[int, str], sp.csr_matrix] = {}
+        self._weights: dict[tuple[int, str], np.ndarray] = {}
         self._steps = _FieldStore(b, n + m, c + 1)
         self._energy = _FieldStore(b, n + m, c + 1)
+        self._edge_bounds(cfg)
 
-    def _new_epoch(
-        self, env: VecDroneDeliveryEnv, k: np.ndarray, wind: np.ndarray, signal: np.ndarray
-    ) -> None:
+    def _edge_bounds(self, cfg: EnvConfig) -> None:
+        """Lightest and heaviest float weight any edge of either field can have: the same
+        operations on the extreme inputs (each is monotone), so every world obeys them."""
+        q_min = max((1.0 - cfg.p_fail) * (1.0 - cfg.p_wind), 1e-3)
+        d_min, d_max = min(cfg.drain_base, cfg.drain_wind), max(cfg.drain_base, cfg.drain_wind)
+        self._w_steps = (1.0, 1.0 / q_min + _HAZARD_PENALTY)
+        self._w_energy = (d_min, (1.0 / q_min - 1.0) * d_max + d_max)
+
+    def _new_epoch(self, env: VecDroneDeliveryEnv, k: np.ndarray) -> None:
         """Worlds ``k`` have new hazards or a new map: their fields start over."""
-        cfg = env.cfg
-        self._wind[k] = wind[k]
-        self._signal[k] = signal[k]
+        s, cfg = env.state, env.cfg
+        self._wind[k] = s.wind[k]
+        self._signal[k] = s.signal[k]
         for e in k.tolist():
             graph = env.graphs[e]
             self._graph_of[e] = graph
             self.gidx[e] = self._graphs.slot(graph)
-            self._csr.pop((e, "steps"), None)
-            self._csr.pop((e, "energy"), None)
+            self._weights.pop((e, "steps"), None)
+            self._weights.pop((e, "energy"), None)
         if len(self._graphs.tables) > 2 * len(self.gidx) + 8:
-            self._compact(env)
+            self._compact()
         self._steps.release(k)
         self._energy.release(k)
-        # the same float operations as hazard.step_field / energy_field, on [K, C]
-        wk = wind[k].reshape(len(k), -1)
-        sk = signal[k].reshape(len(k), -1)
-        q = np.maximum((1.0 - cfg.p_fail * sk) * (1.0 - cfg.p_wind * wk), 1e-3)
-        leave = 1.0 / q
-        enter = _HAZARD_PENALTY * (wk | sk).astype(np.float64)
-        drain = np.where(wk, cfg.drain_wind, cfg.drain_base)
-        leave_e = (1.0 / q - 1.0) * drain
-        self._leave[k], self.enter[k, :-1] = leave, enter
-        self._leave_e[k], self._enter_e[k] = leave_e, drain
-        # fl(a + b) is monotone in a and b, so these bound every edge's float weight
-        self._w_steps[k, 0] = leave.min(axis=1) + enter.min(axis=1)
-        self._w_steps[k, 1] = leave.max(axis=1) + enter.max(axis=1)
-        self._w_energy[k, 0] = leave_e.min(axis=1) + drain.min(axis=1)
-        self._w_energy[k, 1] = leave_e.max(axis=1) + drain.max(axis=1)
+        # the same float operations as hazard.step_field, on [K, C]
+        wind, signal = self._hazards(k)
+        q = np.maximum((1.0 - cfg.p_fail * signal) * (1.0 - cfg.p_wind * wind), 1e-3)
+        self._leave[k] = 1.0 / q
+        self.enter[k, :-1] = _HAZARD_PENALTY * (wind | signal).astype(np.float64)
 
-    def _compact(self, env: VecDroneDeliveryEnv) -> None:
+    def _hazards(self, k: np.ndarray | int) -> tuple[np.ndarray, np.ndarray]:
+        """The wind and low-signal cells of worlds ``k``, ``bool[..., C]``."""
+        cfg = self._cfg
+        p, h, w = cfg.view_radius, cfg.height, cfg.width
+        wind = self._wind[k, p : p + h, p : p + w]
+        signal = self._signal[k, p : p + h, p : p + w]
+        return wind.reshape(*wind.shape[:-2], -1), signal.reshape(*signal.shape[:-2], -1)
+
+    def _compact(self) -> None:
         """Keep only the maps worlds still use (a new map per episode adds up)."""
         self._graphs = _GraphSet(self.zone_cells)
         for e, graph in enumerate(self._graph_of):
@@ -250,46 +253,54 @@ class BatchedFollower:
     # ------------------------------------------------------------------ fields
 
     def _matrix(self, e: int, kind: str) -> sp.csr_matrix:
-        mat = self._csr.get((e, kind))
-        if mat is None:
-            t = self._graphs.tables[self.gidx[e]]
+        """World e's reversed graph with ``kind``'s weights: the map's CSR layout with
+        this world's data (the layout's matrix is shared; only its data is swapped)."""
+        t = self._graphs.tables[self.gidx[e]]
+        data = self._weights.get((e, kind))
+        if data is None:
             if kind == "steps":
                 data = self._leave[e, t.src] + self.enter[e, t.dst]
-            else:
-                data = self._leave_e[e, t.src] + self._enter_e[e, t.dst]
-            n = self.c
-            mat = sp.csr_matrix((data, t.indices, t.indptr), shape=(n, n))
-            self._csr[(e, kind)] = mat
-        return mat
+            else:  # the same float operations as hazard.energy_field
+                cfg = self._cfg
+                wind, signal = self._hazards(e)
+                q = np.maximum((1.0 - cfg.p_fail * signal) * (1.0 - cfg.p_wind * wind), 1e-3)
+                drain = np.where(wind, cfg.drain_wind, cfg.drain_base)
+                data = ((1.0 / q - 1.0) * drain)[t.src] + drain[t.dst]
+            self._weights[(e, kind)] = data
+        t.matrix.data = data
+        return t.matrix
 
-    def rows(self, kind: str, worlds: np.ndarray, slots: np.ndarray) -> np.ndarray:
-        """Pool rows of the ``kind`` ("steps" or "energy") field of each (world, slot),
-        computed where missing; index them as ``self.pool(kind)[row, cell]``."""
+    def values(
+        self, kind: str, worlds: np.ndarray, slots: np.ndarray, cells: np.ndarray
+    ) -> np.ndarray:
+        """Field values ``[K, ...]``: the ``kind`` ("steps" or "energy") cost from
+        ``cells[k, ...]`` (flat cells, or the blocked sentinel C) to the target of slot
+        ``slots[k]`` of world ``worlds[k]``, computing the rows that are missing."""
         store = self._steps if kind == "steps" else self._energy
         idx = store.index[worlds, slots]
-        miss = idx < 0
-        if miss.any():
-            pairs = np.unique(worlds[miss] * store.index.shape[1] + slots[miss])
-            pw, ps = np.divmod(pairs, store.index.shape[1])
-            cut = np.flatnonzero(np.diff(pw)) + 1
-            for wi, sl in zip(np.split(pw, cut), np.split(ps, cut)):
-                e = int(wi[0])
-                targets, inverse = np.unique(self.slot_cells[e, sl], return_inverse=True)
-                d = np.atleast_2d(dijkstra(self._matrix(e, kind), directed=True, indices=targets))
-                r = store.allocate(len(sl))
-                store.rows[r, :-1] = d[inverse]
-                store.rows[r, -1] = np.inf
-                store.index[e, sl] = r
+        if (idx < 0).any():
+            self._compute(kind, store, worlds[idx < 0], slots[idx < 0])
             idx = store.index[worlds, slots]
-        return idx
+        return store.rows[idx.reshape(idx.shape + (1,) * (cells.ndim - 1)), cells]
 
-    def pool(self, kind: str) -> np.ndarray:
-        return (self._steps if kind == "steps" else self._energy).rows
-
-    def values(self, kind: str, worlds: np.ndarray, slots: np.ndarray, cells: np.ndarray):
-        """Field values ``[K, ...]``: the cost from ``cells[k, ...]`` to slot k's target."""
-        r = self.rows(kind, worlds, slots)
-        return self.pool(kind)[r.reshape(r.shape + (1,) * (cells.ndim - 1)), cells]
+    def _compute(
+        self, kind: str, store: _FieldStore, worlds: np.ndarray, slots: np.ndarray
+    ) -> None:
+        """Fill the rows of these (world, slot) pairs, one Dijkstra call per world with
+        the same graph, weights and sorted targets as CostField.fields: the same floats."""
+        todo: dict[int, set[int]] = {}
+        for e, slot in zip(worlds.tolist(), slots.tolist()):
+            todo.setdefault(e, set()).add(slot)
+        for e, wanted in todo.items():
+            sl = sorted(wanted)
+            cells = self.slot_cells[e, sl].tolist()
+            targets = sorted(set(cells))
+            at = {cell: i for i, cell in enumerate(targets)}
+            d = np.atleast_2d(dijkstra(self._matrix(e, kind), directed=True, indices=targets))
+            r = store.allocate(len(sl))
+            store.rows[r, :-1] = d[[at[c] for c in cells]]
+            store.rows[r, -1] = np.inf
+            store.index[e, sl] = r
 
     def home(self, worlds: np.ndarray, here: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Exact (expected steps, expected energy) home of every drone of ``worlds``."""
@@ -327,10 +338,8 @@ class BatchedFollower:
             reach = hop < UNREACHABLE
             hops = hop.astype(np.float64)
             lo, hi = 1.0 - _SLACK, 1.0 + _SLACK
-            s_lo = hops * self._w_steps[:, :1] * lo
-            s_hi = hops * self._w_steps[:, 1:] * hi
-            e_lo = hops * self._w_energy[:, :1] * lo
-            e_hi = hops * self._w_energy[:, 1:] * hi
+            s_lo, s_hi = hops * (self._w_steps[0] * lo), hops * (self._w_steps[1] * hi)
+            e_lo, e_hi = hops * (self._w_energy[0] * lo), hops * (self._w_energy[1] * hi)
             sure = (battery <= safety * e_lo + margin) | (t + safety * s_lo + 2 >= horizon)
             never = (battery > safety * e_hi + margin) & (t + safety * s_hi + 2 < horizon)
             out = ask & reach & sure
@@ -346,9 +355,9 @@ class BatchedFollower:
     def next_cells(self, here: np.ndarray, act: np.ndarray, nbr: np.ndarray) -> np.ndarray:
         """Where each drone ends if its move succeeds (its cell for LAND or a blocked
         move); ``nbr``: the neighbours of ``here``, ``[..., 4]``."""
-        step = np.take_along_axis(nbr, np.minimum(act, 3)[..., None], axis=-1)[..., 0]
-        nxt = np.where(act < _LAND, step, here)
-        return np.where(nxt < self.c, nxt, here)
+        flat = nbr.reshape(-1, 4)
+        step = flat[np.arange(len(flat)), np.minimum(act, 3).reshape(-1)].reshape(act.shape)
+        return np.where((act < _LAND) & (step < self.c), step, here)
 
     def neighbours(self, here: np.ndarray) -> np.ndarray:
         return self._graphs.neighbors[self.gidx[:, None], here]  # [B, N, 4]
