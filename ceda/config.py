@@ -414,6 +414,60 @@ PAPER_SCENARIOS = (
     "dense_patients",
     "sparse_patients",
 )
+# The hard suite (beyond the paper, docs/benchmark.md): worlds the planners do not solve.
+# Designed on calibration seeds 1000-1029; reported on evaluation seeds 0-99.
+HARD = {
+    # short deadlines, spawns spread in time: where a drone waits decides whether the next
+    # patient can be reached at all
+    "golden_hour": {
+        "width": 40,
+        "height": 40,
+        "num_obstacles": 128,
+        "num_patients": 20,
+        "n_init": 2,
+        "spawn_interval": 30,
+        "t_max": 30,
+    },
+    # demand above what the fleet can serve: whom to serve first decides η
+    "surge": {"num_patients": 32, "n_init": 6, "spawn_interval": 10, "t_max": 40},
+    # patients around three incident sites drawn per episode
+    "incident_clusters": {
+        "num_drones": 4,
+        "num_patients": 28,
+        "n_init": 2,
+        "spawn_interval": 20,
+        "t_max": 25,
+        "spawn_layout": "clusters",
+        "num_clusters": 3,
+        "cluster_radius": 4,
+    },
+    # a larger map, more drones, batteries that do not cover a full sweep
+    "wide_area": {
+        "width": 64,
+        "height": 64,
+        "num_obstacles": 330,
+        "num_drones": 6,
+        "num_patients": 24,
+        "n_init": 4,
+        "spawn_interval": 25,
+        "t_max": 32,
+        "battery_capacity": 55.0,
+    },
+    # heavy command loss in wide low-signal zones
+    "blackout": {
+        "num_patients": 16,
+        "n_init": 3,
+        "spawn_interval": 40,
+        "t_max": 60,
+        "p_fail": 0.6,
+        "num_signal_zones": 6,
+        "signal_radius": 5,
+    },
+}
+SCENARIOS.update(HARD)
+HARD_SCENARIOS = tuple(HARD)
+# suite name -> its scenarios, in table order (`ceda evaluate --suite`)
+SUITES: dict[str, tuple[str, ...]] = {"paper": PAPER_SCENARIOS, "hard": HARD_SCENARIOS}
 
 
 # ----------------------------------------------------------------------------------

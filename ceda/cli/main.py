@@ -146,10 +146,25 @@ def evaluate_cmd(
         str | None,
         typer.Option(help="For checkpoints: comma-separated feature groups to zero."),
     ] = None,
+    suite: Annotated[
+        str | None,
+        typer.Option(help="Every policy on every scenario of a suite: paper | hard."),
+    ] = None,
+    only: Annotated[
+        str | None, typer.Option(help="With --suite: comma-separated scenarios of it.")
+    ] = None,
+    workers: Annotated[int, typer.Option(min=1, help="With --suite: parallel jobs.")] = 1,
+    cache: Annotated[
+        Path | None,
+        typer.Option(help="With --suite: job cache folder (default: beside --json)."),
+    ] = None,
+    chunk: Annotated[int, typer.Option(min=1, help="With --suite: episodes per job.")] = 25,
 ) -> None:
     """Run seeded episodes of one or more policies; print SPEC §5 metrics with 95% CIs.
 
     A policy is a registered name (``--list``), ``ceda`` (shipped) or a ``.pt`` checkpoint.
+    ``--suite`` runs them on every scenario of a suite (resumable: finished jobs are
+    cached) and prints one η table with the oracle's margin over the best online policy.
     """
     import json
 
@@ -166,6 +181,25 @@ def evaluate_cmd(
         typer.echo("\n".join(sorted([*available(), *(f"{n} (shipped)" for n in SHIPPED)])))
         return
     names = [n.strip() for n in compare.split(",") if n.strip()] if compare else [policy]
+    if suite is not None:
+        from ceda.experiments.suite import SuiteRun, evaluate_suite, suite_scenarios
+
+        try:
+            if execution != "centralized" or ablate:
+                raise CedaError("--execution/--ablate apply to one scenario, not to --suite")
+            picked = [s.strip() for s in only.split(",") if s.strip()] if only else []
+            scenarios = suite_scenarios(suite, picked)
+            run = SuiteRun(
+                suite, scenarios, tuple(names), episodes, seed, num_envs, chunk, tuple(set_ or ())
+            )
+            evaluate_suite(run, workers, cache, json_out)
+        except CedaError as exc:
+            fail(exc)
+        if json_out is not None:
+            typer.echo(f"wrote {json_out}")
+        return
+    if only is not None:
+        fail(CedaError("--only selects scenarios of a --suite"))
     try:
         cfg = build_env_config(scenario, set_)
         policies = _make_policies(names, cfg, execution, ablate)

@@ -9,10 +9,14 @@ The same :class:`RoutingProblem` snapshot maps onto PyVRP directly:
 * every patient an optional client (``required=False``) whose **prize** is its drop penalty
   (weight), with a hard **time window** ``[open, close]`` (a drone arriving early hovers
   until it opens: how a future patient's spawn enters);
-* durations are the expected steps, distances the part of an arc's expected energy that
-  the base drain of its duration does not cover; the objective is the uncollected prize
-  (a prize unit per unit of weight, above all routes' durations together) plus each route's
-  duration (waiting included).
+* durations are the expected steps, distances each arc's expected energy; the objective
+  is the uncollected prize (a prize unit per unit of weight, above all routes' durations
+  together) plus each route's duration up to its last patient, waiting included. Routes
+  are *open* in the objective (**decided here**): a rolling plan is revised long before
+  a drone flies home, and charging the way home made the planner prefer patients near
+  home (measured: η 0.697 against 0.736 on a surge world, equal on ``sparse_patients``).
+  The way home stays a constraint: in the battery (distance), and through the horizon,
+  which becomes each patient's latest arrival from which some drone still gets home.
 
 PyVRP's own ``release_time`` holds a vehicle at its *depot* until every client on its route
 is released; a drone that is already airborne may instead fly to a future patient early
@@ -59,8 +63,8 @@ class HGSSettings:
     improvement) stop the search deterministically; ``time_limit_ms`` guards the wall
     time of the search loop; ``seed`` fixes its random stream."""
 
-    max_iterations: int = 400
-    patience: int = 100
+    max_iterations: int = 200
+    patience: int = 50
     time_limit_ms: float = 1000.0
     seed: int = 0
     penalty: float = 10.0  # per unit of time warp or excess distance, in prize units
@@ -164,6 +168,12 @@ class ScaledProblem:
         excess += int(self.excess[at, v + k])
         return t, excess, wait
 
+    def latest(self, j: int, use: list[int], v: int) -> int:
+        """The latest arrival at patient j that its window and some vehicle's way home
+        before its end time allow."""
+        home = max(int(self.end_by[k] - self.travel[2 * v + j, v + k]) for k in use) if use else -1
+        return min(int(self.close[j]), home)
+
     def overdraft(self, k: int, route: list[int], v: int) -> int:
         """How far the route's battery use (duration + excess) exceeds the capacity."""
         t, excess, _ = self.used(k, route, v)
@@ -201,7 +211,7 @@ def solve_hgs(
     sc = ScaledProblem.of(problem)
     feasible = [sc.fits(k, [], v) for k in range(v)]
     use = [k for k in range(v) if feasible[k]]
-    served = [j for j in range(p) if sc.open[j] <= sc.close[j]]
+    served = [j for j in range(p) if sc.open[j] <= sc.latest(j, use, v)]
     result = RoutingResult(
         routes=[[] for _ in range(v)],
         arrival=[[] for _ in range(v)],
@@ -271,18 +281,24 @@ class _Model:
         for m in (self.dur, self.dist):
             m[:, :u] = 0  # nothing enters a start node
             np.fill_diagonal(m, 0)
-        self.locations = [Location(0.0, 0.0) for _ in keep]  # unused: matrices are given
-        self.depots = [Depot(location=i) for i in range(2 * u)]
+        # open routes: the way home costs nothing in the objective (a rolling plan is
+        # revised long before the drone flies home); it stays in the battery (distance) and
+        # the horizon becomes each patient's latest arrival that still gets some drone home
+        home = self.dur[:, u : 2 * u].copy()
+        self.dur[:, u : 2 * u] = 0
+        latest = (sc.end_by[use][None, :] - home[2 * u :]).max(axis=1)
         self.clients = [
             Client(
                 location=2 * u + c,
                 tw_early=int(sc.open[j]),
-                tw_late=int(sc.close[j]),
+                tw_late=int(min(sc.close[j], latest[c])),
                 prize=int(sc.prize[j]),
                 required=False,
             )
             for c, j in enumerate(served)
         ]
+        self.locations = [Location(0.0, 0.0) for _ in keep]  # unused: matrices are given
+        self.depots = [Depot(location=i) for i in range(2 * u)]
 
     def solve(
         self, settings: HGSSettings, warm: list[list[int]] | None, shift: np.ndarray
