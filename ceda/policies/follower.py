@@ -302,17 +302,37 @@ class BatchedFollower:
             store.rows[r, -1] = np.inf
             store.index[e, sl] = r
 
-    def home(self, worlds: np.ndarray, here: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Exact (expected steps, expected energy) home of every drone of ``worlds``."""
-        n = here.shape[1]
-        wi = np.repeat(worlds, n)
-        sl = np.tile(np.arange(n), len(worlds))
-        cells = here[worlds].reshape(-1)
-        steps = self.values("steps", wi, sl, cells).reshape(len(worlds), n)
-        energy = self.values("energy", wi, sl, cells).reshape(len(worlds), n)
-        return steps, energy
-
     # ------------------------------------------------------------------ decisions
+
+    def cost_bounds(self, kind: str, hops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds ``(lo, hi)`` on a ``kind`` field value between cells ``hops`` breadth-
+        first edges apart: every path has at least that many edges, the breadth-first one
+        exactly that many, each weighing between the lightest and the heaviest edge (a
+        float sum of k terms is within k · 2^-53 of the exact one: the slack). Unreachable
+        pairs get inf, the field's own value there."""
+        w = self._w_steps if kind == "steps" else self._w_energy
+        far = hops >= UNREACHABLE
+        h = np.where(far, 0, hops).astype(np.float64)
+        lo = np.where(far, np.inf, h * (w[0] * (1.0 - _SLACK)))
+        hi = np.where(far, np.inf, h * (w[1] * (1.0 + _SLACK)))
+        return lo, hi
+
+    def hops_home(self, worlds: np.ndarray, drones: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        """Breadth-first edges from ``cells`` to the landing zone of ``drones``."""
+        return self._graphs.hop[self.gidx[worlds], drones, cells]
+
+    def hops(self, worlds: np.ndarray, sources: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        """Breadth-first edges ``[K, S, Q]`` between ``sources[k, s]`` and ``cells[k, q]``
+        in world ``worlds[k]`` (the grid graph is undirected; its fields are cached per
+        map for the whole process)."""
+        out = np.empty(sources.shape + cells.shape[1:], np.int64)
+        g = self.gidx[worlds]
+        for slot in np.unique(g).tolist():
+            sel = np.flatnonzero(g == slot)
+            uniq, inverse = np.unique(sources[sel], return_inverse=True)
+            d = self._graphs.tables[slot].graph.distance_fields(uniq)
+            out[sel] = d[inverse.reshape(len(sel), -1)[..., None], cells[sel][:, None, :]]
+        return out
 
     def must_return(
         self,
@@ -330,26 +350,28 @@ class BatchedFollower:
         out = np.zeros((b, n), bool)
         if not ask.any():
             return out
-        t = s.t[:, None]
-        battery = s.battery
-        exact = ask.copy()
-        if safety >= 0.0:  # the formula is then monotone in the costs
-            hop = self._graphs.hop[self.gidx[:, None], np.arange(n)[None, :], here]
-            reach = hop < UNREACHABLE
-            hops = hop.astype(np.float64)
-            lo, hi = 1.0 - _SLACK, 1.0 + _SLACK
-            s_lo, s_hi = hops * (self._w_steps[0] * lo), hops * (self._w_steps[1] * hi)
-            e_lo, e_hi = hops * (self._w_energy[0] * lo), hops * (self._w_energy[1] * hi)
-            sure = (battery <= safety * e_lo + margin) | (t + safety * s_lo + 2 >= horizon)
-            never = (battery > safety * e_hi + margin) & (t + safety * s_hi + 2 < horizon)
-            out = ask & reach & sure
-            exact = ask & ~(reach & (sure | never))
-        if exact.any():
-            worlds = np.flatnonzero(exact.any(axis=1))
-            steps, energy = self.home(worlds, here)
+
+        def rule(t: np.ndarray, battery: np.ndarray, steps: np.ndarray, energy: np.ndarray):
             reserve = safety * energy + margin
-            late = t[worlds] + safety * steps + 2 >= horizon
-            out[worlds] |= exact[worlds] & ((battery[worlds] <= reserve) | late)
+            return (battery <= reserve) | (t + safety * steps + 2 >= horizon)
+
+        t = s.t[:, None]
+        exact = ask
+        if safety >= 0.0:  # the rule then fires more readily the dearer the way home
+            hops = self.hops_home(np.arange(b)[:, None], np.arange(n)[None, :], here)
+            (s_lo, s_hi), (e_lo, e_hi) = (
+                self.cost_bounds("steps", hops),
+                self.cost_bounds("energy", hops),
+            )
+            yes = rule(t, s.battery, s_lo, e_lo)  # fires even if the way is the cheapest
+            no = ~rule(t, s.battery, s_hi, e_hi)  # holds off even if it is the dearest
+            out = ask & yes
+            exact = ask & ~yes & ~no
+        if exact.any():
+            wi, di = np.nonzero(exact)
+            cells = here[wi, di]
+            steps, energy = (self.values(k, wi, di, cells) for k in ("steps", "energy"))
+            out[wi, di] = rule(s.t[wi], s.battery[wi, di], steps, energy)
         return out
 
     def next_cells(self, here: np.ndarray, act: np.ndarray, nbr: np.ndarray) -> np.ndarray:

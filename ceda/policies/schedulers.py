@@ -155,30 +155,55 @@ class SmartScheduler:
         free: np.ndarray,
     ) -> np.ndarray:
         """New claims (roster index per drone, -1 none) of ``worlds`` [K]: feasible pairs
-        (reachable, battery and horizon allow the trip and the way home), best key first."""
-        s, f = env.state, self._follower
+        (reachable, battery and horizon allow the trip and the way home), best key first.
+
+        The expected steps to each active patient are read exactly (they make the key);
+        the battery and horizon tests read the exact energy and the exact way home only
+        where breadth-first bounds on them cannot settle the test."""
+        s, f, horizon = env.state, self._follower, env.cfg.horizon
         k, (n, m) = len(worlds), (here.shape[1], active.shape[1])
-        hk = here[worlds]  # [K, N]
+        hk, pc = here[worlds], f.slot_cells[worlds, n:]  # [K, N], [K, M]
         pk, pj = np.nonzero(active)
         cost = np.full((k, n, m), np.inf)
-        go = np.full((k, n, m), np.inf)
         cost[pk, :, pj] = f.values("steps", worlds[pk], n + pj, hk[pk])
-        go[pk, :, pj] = f.values("energy", worlds[pk], n + pj, hk[pk])
-        wi, di = np.repeat(worlds, n), np.tile(np.arange(n), k)
-        # energy home from each patient cell, and each drone's expected steps home
-        back = f.values("energy", wi, di, np.repeat(f.slot_cells[worlds, n:], n, axis=0))
-        back = back.reshape(k, n, m)
-        home_steps = f.values("steps", wi, di, hk.reshape(-1)).reshape(k, n)
-        t = s.t[worlds][:, None, None]
-        feasible = (
-            free[:, :, None]
-            & active[:, None, :]
-            & np.isfinite(cost)
-            & (go + self.safety * back + self.margin < s.battery[worlds][:, :, None])
-            & (t + cost + self.safety * home_steps.max(axis=1)[:, None, None] < env.cfg.horizon)
+        battery, t = s.battery[worlds][:, :, None], s.t[worlds][:, None, None]
+        safety, margin = self.safety, self.margin
+
+        def fits(go: np.ndarray, back: np.ndarray) -> np.ndarray:  # [K, N, M]
+            return go + safety * back + margin < battery
+
+        def in_time(home_steps: np.ndarray, sel: slice | np.ndarray = slice(None)):
+            return t[sel] + cost[sel] + safety * home_steps.max(axis=1)[:, None, None] < horizon
+
+        base = free[:, :, None] & active[:, None, :] & np.isfinite(cost)
+        drones = np.arange(n)[None, :, None]
+        # breadth-first from the patients' cells (the world keeps those fields anyway)
+        go_lo, go_hi = f.cost_bounds("energy", f.hops(worlds, pc, hk).transpose(0, 2, 1))
+        back_lo, back_hi = f.cost_bounds(
+            "energy", f.hops_home(worlds[:, None, None], drones, pc[:, None, :])
         )
+        home_lo, home_hi = f.cost_bounds("steps", f.hops_home(worlds[:, None], drones[..., 0], hk))
+        if safety >= 0.0:  # both tests are then monotone in the costs
+            trip, trip_maybe = fits(go_hi, back_hi), fits(go_lo, back_lo)
+            time, time_maybe = in_time(home_hi), in_time(home_lo)
+        else:
+            trip, trip_maybe = np.zeros_like(base), np.ones_like(base)
+            time, time_maybe = trip.copy(), trip_maybe.copy()
+        # exact values only where they can still change a pair's answer
+        ask = base & ~trip & trip_maybe & time_maybe
+        if ask.any():
+            ki, di, pi = np.nonzero(ask)
+            go = f.values("energy", worlds[ki], n + pi, hk[ki, di])
+            back = f.values("energy", worlds[ki], di, pc[ki, pi])
+            trip[ki, di, pi] = go + safety * back + margin < battery[ki, di, 0]
+        redo = (base & ~time & time_maybe & trip).any(axis=(1, 2))
+        if redo.any():
+            wk = np.flatnonzero(redo)
+            wi, di = np.repeat(worlds[wk], n), np.tile(np.arange(n), len(wk))
+            home_steps = f.values("steps", wi, di, hk[wk].reshape(-1)).reshape(len(wk), n)
+            time[wk] = in_time(home_steps, wk)
         key = priority(self.rule, cost, s.timer[worlds], s.weight[worlds])
-        return greedy_claims(np.where(feasible, key, np.inf))
+        return greedy_claims(np.where(base & trip & time, key, np.inf))
 
 
 class FieldCache:
