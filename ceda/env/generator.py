@@ -94,7 +94,7 @@ def draw_roster(cfg: EnvConfig, obstacles: np.ndarray, rng: np.random.Generator)
     for x, y in cfg.zones + cfg.starts:
         allowed[y, x] = False
     if cfg.spawn_layout == "clusters":
-        flat = cluster_cells(allowed, m, cfg.num_clusters, cfg.cluster_radius, rng)
+        flat, _ = cluster_cells(allowed, m, cfg.num_clusters, cfg.cluster_radius, rng)
     else:  # the draw of SPEC §1, unchanged: the same cells for the same seed
         flat = rng.choice(np.flatnonzero(allowed), size=m, replace=False)
     ys, xs = np.divmod(flat, w)
@@ -126,8 +126,9 @@ def draw_roster(cfg: EnvConfig, obstacles: np.ndarray, rng: np.random.Generator)
 
 def cluster_cells(
     allowed: np.ndarray, m: int, sites: int, radius: int, rng: np.random.Generator
-) -> np.ndarray:
-    """``m`` distinct flat cells of ``allowed`` (``bool[H, W]``) around incident sites.
+) -> tuple[np.ndarray, np.ndarray]:
+    """``m`` distinct flat cells of ``allowed`` (``bool[H, W]``) around incident sites,
+    and the site of each (flat cells, ``[m]`` each).
 
     ``sites`` site cells are drawn uniformly from the allowed cells (distinct while there
     are enough); each patient picks a site uniformly and a cell uniformly among the allowed
@@ -146,7 +147,8 @@ def cluster_cells(
     cy, cx = np.divmod(centre, w)
     ys, xs = np.divmod(np.arange(h * w), w)
     out = np.empty(m, dtype=np.int64)
-    for i, k in enumerate(rng.integers(0, sites, size=m)):
+    pick = rng.integers(0, sites, size=m)
+    for i, k in enumerate(pick):
         near = np.maximum(np.abs(ys - cy[k]), np.abs(xs - cx[k])) <= radius
         pool = np.flatnonzero(free & near)
         if pool.size:
@@ -156,7 +158,7 @@ def cluster_cells(
             cell = int(np.argmin(np.where(free, dist, h * w + w)))
         out[i] = cell
         free[cell] = False
-    return out
+    return out, centre[pick].astype(np.int64)
 
 
 class RouteTable:

@@ -74,8 +74,12 @@ class SuiteRun:
     def check(self) -> None:
         """Fail before any job runs if a policy cannot play a scenario (a checkpoint
         whose input size does not fit its world says which field differs)."""
-        from ceda.policies.resolve import resolve_policy
+        from ceda.policies.base import make_policy
+        from ceda.policies.resolve import is_checkpoint, resolve_policy
 
+        for name in self.policies:
+            if not is_checkpoint(name):
+                make_policy(name)  # an unknown name says so, with the registered ones
         if self.episodes < 1:
             raise CedaError(f"episodes = {self.episodes} must be >= 1")
         if self.chunk < 1:

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -307,6 +308,7 @@ class _Model:
         per vehicle the longest route duration allowed (time units, waiting included)."""
         from pyvrp import ProblemData, Route, Solution, VehicleType
         from pyvrp import solve as pyvrp_solve
+        from pyvrp.exceptions import PenaltyBoundWarning
 
         sc, u = self.sc, len(self.use)
         types = [
@@ -330,14 +332,18 @@ class _Model:
         if warm is not None and any(warm):
             initial = Solution(data, [Route(data, w, r) for r, w in enumerate(warm) if w])
         budget = _Budget(settings)
-        res = pyvrp_solve(
-            data,
-            budget,
-            seed=settings.seed,
-            collect_stats=False,
-            params=_params(settings, self.sc.prize_unit),
-            initial_solution=initial,
-        )
+        with warnings.catch_warnings():
+            # the penalties are fixed (min = max), so "a penalty reached its maximum" is
+            # always true and says nothing
+            warnings.simplefilter("ignore", PenaltyBoundWarning)
+            res = pyvrp_solve(
+                data,
+                budget,
+                seed=settings.seed,
+                collect_stats=False,
+                params=_params(settings, self.sc.prize_unit),
+                initial_solution=initial,
+            )
         if budget.timed_out:
             return None
         routes: list[list[int]] = [[] for _ in range(u)]

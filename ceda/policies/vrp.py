@@ -376,19 +376,23 @@ class RollingHorizonVRP:
 
 def expiry_weight(env: VecDroneDeliveryEnv, e: int, patients: np.ndarray) -> np.ndarray:
     """The weight each roster patient of world e will have if nobody serves it: its
-    weight at the last step it is alive (the timer runs out) or at the horizon, from its
-    survival curve and thresholds (SPEC §1: weights only escalate). What η loses when the
-    patient goes unserved."""
+    weight at the last step it is alive (when its timer runs out) or at the horizon, from
+    its survival curve and thresholds (SPEC §1: weights only escalate). What η loses when
+    the patient goes unserved."""
     s, cfg = env.state, env.cfg
     r = s.roster
     spawn = r.spawn_step[e, patients]
-    elapsed = np.minimum(cfg.t_max - 1, cfg.horizon - spawn).astype(np.float64)
+    pending = s.status[e, patients] == PatientStatus.PENDING
+    # steps since spawn at the last weight update before expiry: a pending patient will
+    # spawn with the full timer; an active one has ``timer`` steps left
+    last = np.where(pending, cfg.t_max - 1, s.t[e] - spawn + s.timer[e, patients] - 1)
+    elapsed = np.minimum(last, cfg.horizon - spawn).astype(np.float64)
     x = np.clip(r.decay_a[e, patients] * elapsed - r.decay_b[e, patients], -700, 700)
     surv = 1.0 / (1.0 + np.exp(x))
     crit, ser = r.theta_critical[e, patients], r.theta_serious[e, patients]
     level = np.where(surv < crit, 3, np.where(surv < ser, 2, 1))
-    now = np.where(s.status[e, patients] == PatientStatus.PENDING, r.triage[e, patients], 0)
-    return np.maximum.reduce([level, now, s.weight[e, patients]]).astype(np.float64)
+    now = np.where(pending, r.triage[e, patients], s.weight[e, patients])
+    return np.maximum(level, now).astype(np.float64)
 
 
 def _hazard_cells(env: VecDroneDeliveryEnv, e: int) -> np.ndarray:
