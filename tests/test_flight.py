@@ -248,14 +248,16 @@ def _fly(condition: str = "nominal", seed: int = 0, **kw):
 
 
 def test_nominal_episode_lands_both_and_the_world_is_authoritative():
-    log, be = _fly()
+    log, be = _fly(sync_tolerance_m=2.0)  # the `ceda fly` default: the world waits
     assert log.aborted is None
     # the world decided every cell: flying it changes nothing in its metrics
     assert log.record == run_episodes(make_policy("smart_edf"), EnvConfig(), 1, seed=0)[0]
     assert log.record["landed_all"] == 1.0
     assert all(v.on_ground and not v.armed for v in be.vehicles)
     s = log.summary()
-    assert 0.5 < s["tracking_mean_m"] < 4.0 and s["tracking_max_m"] < 12.0
+    # the calibrated vehicle, world held at 2 m: ~2 m on average (PX4 SITL: 2.1 m)
+    assert 0.5 < s["tracking_mean_m"] < 3.0 and s["tracking_max_m"] < 6.0
+    assert s["world_landed_all"] == 1.0 and s["vehicles_landed"] == 1.0
     names = [e["event"] for e in log.events]
     for phase in ("arm", "takeoff", "offboard", "reposition", "loop", "land", "down"):
         assert phase in names
@@ -374,6 +376,48 @@ def test_cancellation_lands_both_before_it_propagates():
     assert all(v.on_ground and not v.armed for v in be.vehicles)
     assert log.vehicles_down == [True, True]
     assert sorted(e["drone"] for e in log.events if e["event"] == "vehicle_down") == [0, 1]
+
+
+def test_altitude_step_separates_the_vehicles_in_3d():
+    log, _ = _fly(max_ticks=40, altitude_step_m=1.5, sync_tolerance_m=2.0)
+    heights = log.arrays()["actual"][10:, :, 2]
+    assert np.allclose(heights.mean(axis=0), [5.0, 6.5], atol=0.2)
+    assert log.min_separation_m >= 1.0  # 3-D: never closer than (nearly) the step
+    with pytest.raises(CedaError, match="altitude_step_m = -1"):
+        FlightConfig(altitude_step_m=-1)
+
+
+def test_tracking_bound_is_certified_and_tight_on_easy_cells():
+    from ceda.flight.bound import tracking_bound
+
+    # staying put is free; a 2 m jump can never be met in the first tick
+    assert tracking_bound(np.zeros((20, 2))).mean_dual == pytest.approx(0.0, abs=1e-6)
+    jump = np.tile([2.0, 0.0], (12, 1))
+    b = tracking_bound(jump, iters=400)
+    # at the end of tick 0 a point mass from rest covers at most ½·9.81·0.25² ≈ 0.31 m
+    assert b.mean_dual <= b.mean_primal + 1e-9
+    assert b.mean_dual * 12 >= (2.0 - 0.31) - 0.05
+    # a 4 Hz staircase from rest (8 m/s): far from free, below what PX4's lag allows
+    stair = np.stack([2.0 * np.arange(1, 41), np.zeros(40)], axis=1)
+    sb = tracking_bound(stair, iters=400)
+    assert 1.0 < sb.mean_dual <= sb.mean_primal < 4.0
+
+
+def test_path_predictor_follows_the_target_choice():
+    from ceda.env.core import VecDroneDeliveryEnv
+    from ceda.flight.plan import PathPredictor
+
+    cfg = EnvConfig()
+    env = VecDroneDeliveryEnv(1, cfg, seed=[0], autoreset=False)
+    pred = PathPredictor(6)
+    active = int(np.flatnonzero(env.state.status[0] == 1)[0])
+    cells = pred.predict(env, np.array([active, cfg.num_patients]), two_level=True)
+    assert cells.shape == (2, 7, 2)
+    assert (cells[:, 0] == env.state.pos[0]).all()
+    steps = np.abs(np.diff(cells[0], axis=0)).sum(axis=1)
+    assert (steps == 1).all()  # one 4-neighbour cell per world step, towards the patient
+    assert (cells[1] == cells[1, 0]).all()  # waiting near the zone: nothing to lead along
+    assert (pred.predict(env, np.array([0, 0]), two_level=False) == env.state.pos[0][:, None]).all()
 
 
 def test_flight_config_names_bad_values():

@@ -125,7 +125,8 @@ def test_two_test_vehicles_fly_a_short_episode_through_mavsdk(rig):
         times = np.array(v.setpoint_times)
         assert len(times) > 40 and np.diff(times).max() < 0.5
     s = log.summary()
-    assert s["tracking_mean_m"] is not None and s["tracking_mean_m"] < 5.0
+    # 30 ticks of a fixed 4 Hz world from rest: the calibrated vehicle is still catching up
+    assert s["tracking_mean_m"] is not None and s["tracking_mean_m"] < 8.0
     # the world decided the cells: same actions, same record as the kinematic backend
     kin = KinematicBackend(fc.grid, rig.cfg.zones)
     ref = asyncio.run(Coordinator(kin, make_policy("smart_edf"), rig.cfg, None, fc).run_episode(0))

@@ -68,6 +68,17 @@ def register(app: typer.Typer) -> None:
             typer.Option("--set", help="Override a config field, e.g. --set env.p_fail=0.6."),
         ] = None,
         altitude: Annotated[float, typer.Option(help="Flight height above ground (m).")] = 5.0,
+        altitude_step: Annotated[
+            float,
+            typer.Option(help="Drone i flies at --altitude + i x this (m): 3-D separation."),
+        ] = 0.0,
+        bound: Annotated[
+            bool,
+            typer.Option(
+                help="Also compute the lower bound on the tracking error that the calibrated "
+                "dynamics allow for the flown cells (meaningful with --sync-tolerance 0)."
+            ),
+        ] = False,
         cell_size: Annotated[float, typer.Option(help="Metres per grid cell.")] = 2.0,
         origin: Annotated[
             str, typer.Option(help="NORTH,EAST metres of cell (0, 0) in the grid frame.")
@@ -157,6 +168,7 @@ def register(app: typer.Typer) -> None:
             flight = FlightConfig(
                 tick_hz=tick_hz,
                 altitude_m=altitude,
+                altitude_step_m=altitude_step,
                 cell_size_m=cell_size,
                 origin_north_m=north,
                 origin_east_m=east,
@@ -229,6 +241,13 @@ def register(app: typer.Typer) -> None:
         }
         if backend == "mavsdk":
             meta.update(urls=be.urls, frame=frame, speed_factor=speed_factor)
+        if bound:
+            meta["tracking_bound"] = report.tracking_bounds(results, env_cfg, flight)
+            for name, b in meta["tracking_bound"].items():
+                typer.echo(
+                    f"{name}: tracking lower bound (mean, certified) {b['mean_dual_m']:.2f} m "
+                    f"(best trajectory found {b['mean_primal_m']:.2f} m)"
+                )
         payload = report.results_payload(results, conds, meta, env_cfg, flight)
         json_path = report.write_json(out / "flight.json", payload)
         typer.echo(f"wrote {json_path}")

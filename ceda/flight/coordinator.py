@@ -78,6 +78,9 @@ class FlightConfig:
     # measured on the kinematic model (3 nominal episodes): 0 -> mean tracking error 3.7 m,
     # 1 -> 3.3 m but up to 13 m when the policy dithers between two cells, 0.5 -> 2.4 m
     feedforward_gain: float = 0.5
+    # drone i flies the loop at altitude_m + i·altitude_step_m: vehicles in adjacent cells
+    # then pass above each other (the separation is measured in 3-D)
+    altitude_step_m: float = 0.0
     max_ticks: int | None = None  # None: until the world's episode ends
     sync_tolerance_m: float | None = None  # hold the world until vehicles are this close
     telemetry_timeout_s: float = 1.0
@@ -114,6 +117,9 @@ class FlightConfig:
         g = self.feedforward_gain
         if isinstance(g, bool) or not isinstance(g, (int, float)) or not 0 <= g <= 1:
             raise CedaError(f"feedforward_gain = {g!r} must be a number in [0, 1]")
+        step = self.altitude_step_m
+        if isinstance(step, bool) or not isinstance(step, (int, float)) or not 0 <= step <= 20:
+            raise CedaError(f"altitude_step_m = {step!r} must be a number in [0, 20] (m)")
         if self.hold_before_land_s < 0:
             raise CedaError(f"hold_before_land_s = {self.hold_before_land_s!r} must be >= 0")
         if self.max_ticks is not None and (
@@ -132,6 +138,10 @@ class FlightConfig:
     @property
     def tick_s(self) -> float:
         return 1.0 / self.tick_hz
+
+    def altitude(self, i: int) -> float:
+        """Drone ``i``'s flight height during the loop (m above its ground reading)."""
+        return self.altitude_m + i * self.altitude_step_m
 
 
 class TelemetryLost(FlightError):
@@ -412,12 +422,11 @@ class Coordinator:
         await self._wait(up, self.cfg.takeoff_timeout_s, "takeoff")
 
     async def _reposition(self, start_cells: np.ndarray) -> None:
-        alt = self.cfg.altitude_m
         self._event("offboard")
         # hover where each vehicle is, stream, then switch (PX4 needs the stream first)
         for i in range(self.n):
             tel = self._tel(i)
-            await self.backend.start_offboard(i, tel.north, tel.east, alt)
+            await self.backend.start_offboard(i, tel.north, tel.east, tel.height)
         # the mode is reported with the next heartbeat; from then on leaving it is a failsafe
         await self._wait(
             lambda: all(self._tel(i).mode == "OFFBOARD" for i in range(self.n)),
@@ -427,13 +436,16 @@ class Coordinator:
         target = self.grid.cell_to_ne(start_cells)
         self._event("reposition", cells=start_cells.tolist())
         for i in range(self.n):
-            await self.backend.set_setpoint(i, float(target[i, 0]), float(target[i, 1]), alt)
+            await self.backend.set_setpoint(
+                i, float(target[i, 0]), float(target[i, 1]), self.cfg.altitude(i)
+            )
 
         def there() -> bool:
             for i in range(self.n):
                 tel = self._tel(i)
                 off = math.hypot(tel.north - target[i, 0], tel.east - target[i, 1])
-                if off > self.cfg.reposition_tolerance_m or abs(tel.height - alt) > 0.5:
+                high = abs(tel.height - self.cfg.altitude(i)) > 0.5
+                if off > self.cfg.reposition_tolerance_m or high:
                     return False
             return True
 
@@ -516,7 +528,7 @@ class Coordinator:
                     i,
                     float(target[i, 0]),
                     float(target[i, 1]),
-                    cfg.altitude_m,
+                    cfg.altitude(i),
                     float(vel[i, 0]),
                     float(vel[i, 1]),
                 )
@@ -592,7 +604,7 @@ class Coordinator:
         if going_home:
             self._event("return_home", drones=going_home)
             for i in going_home:
-                h = alt + RETURN_STACK_M * i
+                h = max(alt + RETURN_STACK_M * i, self.cfg.altitude(i))
                 await self.backend.set_setpoint(i, float(home[i, 0]), float(home[i, 1]), h)
 
             def home_reached() -> bool:

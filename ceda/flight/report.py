@@ -238,6 +238,33 @@ def write_trajectories(path: Path, results: Mapping[str, Sequence[EpisodeLog]]) 
     return path
 
 
+def tracking_bounds(
+    results: Mapping[str, Sequence[EpisodeLog]], env_config: EnvConfig, flight: FlightConfig
+) -> dict[str, dict[str, Any]]:
+    """Per condition: the lower bound on the mean tracking error for the cells each
+    episode flew (:mod:`ceda.flight.bound`), averaged over episodes like the tracking."""
+    from ceda.flight.bound import episode_bound
+
+    grid = flight.grid
+    out = {}
+    for name, logs in results.items():
+        duals, primals = [], []
+        for log in logs:
+            a = log.arrays()
+            if not len(a["intended"]):
+                continue
+            start = grid.cell_to_ne(np.asarray(env_config.starts))
+            b = episode_bound(start, a["intended"], np.isfinite(a["error"]), flight.tick_s)
+            duals.append(b.mean_dual)
+            primals.append(b.mean_primal)
+        out[name] = {
+            "mean_dual_m": float(np.mean(duals)) if duals else None,
+            "mean_primal_m": float(np.mean(primals)) if primals else None,
+            "episodes": len(duals),
+        }
+    return out
+
+
 # ---------------------------------------------------------------------- figures
 
 _COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown")
@@ -299,7 +326,8 @@ def plot_trajectories(
         ax.legend(loc="upper left", fontsize=8)
     for ax in list(axes.flat)[len(names) :]:
         ax.axis("off")
-    fig.suptitle("Actual (solid) vs intended (dashed) trajectories; squares: landing zones")
+    # two short lines: a one-panel figure is only ~5 in wide (the title was cut there)
+    fig.suptitle("Actual (solid) vs intended (dashed) paths\nsquares: landing zones", fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
