@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scipy.sparse.csgraph import dijkstra
 
 from ceda import EnvConfig
 from ceda.agents.actions import DecisionClock, TargetActions
@@ -28,7 +29,7 @@ from ceda.env.types import Action, PatientStatus
 from ceda.planning.hazard import energy_field, step_field
 from ceda.policies import follower_reference as reference
 from ceda.policies import make_policy
-from ceda.policies.follower import BatchedFollower
+from ceda.policies.follower import BatchedFollower, dial, dial_buckets
 from ceda.policies.follower_reference import RefSmartScheduler, RefTargetActions
 from ceda.policies.schedulers import SmartScheduler
 from tests.conftest import clear_patients, place_patient, quiet_config, set_drones, set_zone
@@ -265,3 +266,38 @@ def test_csr_layout_and_hover_table_match_the_per_world_objects():
             np.testing.assert_array_equal(
                 t.hover[i, free], g.first_moves(free, np.full(len(free), z))
             )
+
+
+@pytest.mark.parametrize(
+    "p_fail,p_wind,drain", [(0.3, 0.2, 0.1), (1.0, 0.9, 0.05), (0.6, 0.0, 2.0)]
+)
+def test_the_bucket_queue_finds_scipys_floats(p_fail, p_wind, drain):
+    # dial() in plain Python (numba compiles the same function) against SciPy's Dijkstra,
+    # on both fields of small worlds with many hazards: the same float in every cell
+    cfg = EnvConfig(
+        width=12, height=12, num_obstacles=20, num_wind_zones=3, num_signal_zones=3,
+        p_fail=p_fail, p_wind=p_wind, drain_base=drain, landing_zones=((0, 0), (11, 11)),
+        num_patients=4, n_init=2,
+    )  # fmt: skip
+    env = VecDroneDeliveryEnv(3, cfg, seed=7)
+    f = BatchedFollower()
+    f.sync(env)
+    rng = np.random.default_rng(0)
+    for e in range(3):
+        free = np.flatnonzero(~env.graphs[e].obstacles.reshape(-1))
+        sources = np.sort(rng.choice(free, 3, replace=False))
+        for kind in ("steps", "energy"):
+            mat = f._matrix(e, kind)
+            delta, ring = f._buckets[kind]
+            assert delta > 0.0
+            want = dijkstra(mat, directed=True, indices=sources)
+            got = np.empty_like(want)
+            dial(mat.indptr, mat.indices, mat.data, sources, got, delta, ring)
+            assert got.tobytes() == want.tobytes()
+            assert np.isfinite(got[:, free]).all()
+
+
+def test_the_bucket_queue_steps_aside_where_an_edge_may_weigh_nothing():
+    assert dial_buckets(0.0, 1.0) == (0.0, 0)  # drain_base = 0: SciPy's Dijkstra then
+    assert dial_buckets(1.0, 2.29) == (1.0, 6)
+    assert dial_buckets(0.1, 0.55)[0] == 0.0625  # a power of two, exact bucket bounds

@@ -22,7 +22,9 @@ code as the reference and compares every action). What makes it fast:
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import math
+import os
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -213,6 +215,9 @@ class BatchedFollower:
         d_min, d_max = min(cfg.drain_base, cfg.drain_wind), max(cfg.drain_base, cfg.drain_wind)
         self._w_steps = (1.0, 1.0 / q_min + _HAZARD_PENALTY)
         self._w_energy = (d_min, (1.0 / q_min - 1.0) * d_max + d_max)
+        self._buckets = {
+            k: dial_buckets(*w) for k, w in (("steps", self._w_steps), ("energy", self._w_energy))
+        }
 
     def _new_epoch(self, env: VecDroneDeliveryEnv, k: np.ndarray) -> None:
         """Worlds ``k`` have new hazards or a new map: their fields start over."""
@@ -296,11 +301,22 @@ class BatchedFollower:
             cells = self.slot_cells[e, sl].tolist()
             targets = sorted(set(cells))
             at = {cell: i for i, cell in enumerate(targets)}
-            d = np.atleast_2d(dijkstra(self._matrix(e, kind), directed=True, indices=targets))
+            d = self._search(self._matrix(e, kind), targets, kind)
             r = store.allocate(len(sl))
             store.rows[r, :-1] = d[[at[c] for c in cells]]
             store.rows[r, -1] = np.inf
             store.index[e, sl] = r
+
+    def _search(self, mat: sp.csr_matrix, targets: list[int], kind: str) -> np.ndarray:
+        """``float64[len(targets), C]``: SciPy's Dijkstra, or with numba the bucket queue
+        (:func:`dial`), which finds the same floats ~3.5× faster on these graphs."""
+        kernel = _compiled_dial()
+        delta, ring = self._buckets[kind]
+        if kernel is None or delta == 0.0:
+            return np.atleast_2d(dijkstra(mat, directed=True, indices=targets))
+        out = np.empty((len(targets), self.c))
+        kernel(mat.indptr, mat.indices, mat.data, np.asarray(targets, np.int64), out, delta, ring)
+        return out
 
     # ------------------------------------------------------------------ decisions
 
@@ -516,3 +532,93 @@ def _banned(
     hit = (cells[:, :, None] == here[:, None, :]) & others[:, None, :]
     hit |= (cells[:, :, None] == nxt[:, None, :]) & earlier[:, None, :]
     return hit.any(axis=2)
+
+
+# ---------------------------------------------------------------------------- bucket queue
+
+
+def dial_buckets(lightest: float, heaviest: float) -> tuple[float, int]:
+    """Bucket width (a power of two no wider than the lightest edge, so bucket bounds are
+    exact floats) and ring size for :func:`dial`; width 0 where it does not apply (an
+    edge may weigh 0, or the ring would be too long)."""
+    if not lightest > 0.0:
+        return 0.0, 0
+    delta = 2.0 ** math.floor(math.log2(lightest))
+    ring = int(heaviest / delta) + 4  # a relaxed cost lands at most heaviest/delta + 2 ahead
+    return (delta, ring) if ring <= 1 << 16 else (0.0, 0)
+
+
+def dial(
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    data: np.ndarray,
+    sources: np.ndarray,
+    out: np.ndarray,
+    delta: float,
+    ring: int,
+) -> None:
+    """Shortest-path costs from each of ``sources`` over a CSR graph whose weights lie in
+    ``[delta, (ring - 4) * delta]``, into ``out[s]`` (Dial's bucket queue).
+
+    Every cost in bucket ``b`` (``[b·delta, (b+1)·delta)``) is final once the buckets
+    before it are done: an edge adds at least ``delta``, so nothing in bucket ``b`` or
+    later can lower it. Each cost is the least ``cost[u] + w`` over the in-edges of settled
+    nodes, the float SciPy's Dijkstra computes, whatever the order within a bucket (the
+    float sum is monotone in ``cost[u]``). Compiled by numba when installed; plain Python
+    otherwise (what the tests run on small graphs)."""
+    n = len(indptr) - 1
+    cap = len(data) + 1  # each edge is relaxed at most once, when its tail settles
+    nxt = np.empty(cap, np.int64)  # entry -> next entry of its bucket
+    node = np.empty(cap, np.int64)
+    head = np.empty(ring, np.int64)
+    done = np.empty(n, np.bool_)
+    inv = 1.0 / delta
+    for s in range(len(sources)):
+        cost = out[s]
+        cost[:] = np.inf
+        done[:] = False
+        head[:] = -1
+        cost[sources[s]] = 0.0
+        node[0], nxt[0], head[0] = sources[s], -1, 0
+        used, pending, b = 1, 1, 0
+        while pending > 0:
+            e = head[b % ring]
+            head[b % ring] = -1
+            while e >= 0:
+                pending -= 1
+                u = node[e]
+                e = nxt[e]
+                if done[u] or int(cost[u] * inv) != b:
+                    continue  # settled already, or an entry its cost has since undercut
+                done[u] = True
+                cu = cost[u]
+                for j in range(indptr[u], indptr[u + 1]):
+                    v = indices[j]
+                    c = cu + data[j]
+                    if not done[v] and c < cost[v]:
+                        cost[v] = c
+                        k = int(c * inv) % ring
+                        node[used], nxt[used], head[k] = v, head[k], used
+                        used += 1
+                        pending += 1
+            b += 1
+
+
+def _compiled_dial() -> Any:
+    """:func:`dial` compiled by numba (cached on disk), or None without numba or with
+    ``CEDA_NUMBA=0`` (then SciPy's Dijkstra runs: the same floats)."""
+    global _dial_compiled
+    if _dial_compiled is _UNSET:
+        try:
+            if os.environ.get("CEDA_NUMBA", "1") == "0":
+                raise ImportError("CEDA_NUMBA=0")
+            import numba
+        except ImportError:
+            _dial_compiled = None
+        else:
+            _dial_compiled = numba.njit(cache=True, nogil=True)(dial)
+    return _dial_compiled
+
+
+_UNSET: Any = object()
+_dial_compiled: Any = _UNSET
