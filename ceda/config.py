@@ -295,7 +295,9 @@ class EnvConfig:
             raise ConfigError(
                 f"scenario = {name!r} is unknown: choose one of {', '.join(SCENARIOS)}"
             )
-        return from_dict(cls, {**SCENARIOS[name], **overrides}, prefix="env")
+        data = {**SCENARIOS[name], **overrides}
+        fit_roster(data, set(overrides))
+        return from_dict(cls, data, prefix="env")
 
     def replace(self, **changes: Any) -> EnvConfig:
         return dataclasses.replace(self, **changes)
@@ -585,6 +587,7 @@ def apply_overrides(obj: T, overrides: Iterable[str] | Mapping[str, Any], prefix
     """
     items = overrides.items() if isinstance(overrides, Mapping) else map(parse_override, overrides)
     data = to_dict(obj)
+    changed: set[str] = set()
     for key, value in items:
         parts = key.split(".")
         if prefix:
@@ -604,7 +607,22 @@ def apply_overrides(obj: T, overrides: Iterable[str] | Mapping[str, Any], prefix
             allowed = ", ".join(sorted(node))
             raise ConfigError(f"unknown config key {key!r}: allowed keys here are {allowed}")
         node[parts[-1]] = value
+        changed.add(".".join(parts))
+    if isinstance(obj, EnvConfig):
+        fit_roster(data, changed)
     return from_dict(type(obj), data, prefix=prefix)
+
+
+def fit_roster(data: dict[str, Any], changed: set[str]) -> None:
+    """A roster size given without ``n_init`` caps the ``n_init`` it inherits (from a
+    scenario or a file): ``--set env.num_patients=4`` on ``dense_patients`` (N_init 6)
+    starts with all 4 active instead of failing. Both given and inconsistent stays an
+    error."""
+    m, n_init = data.get("num_patients"), data.get("n_init")
+    given = "num_patients" in changed and "n_init" not in changed
+    ints = all(isinstance(v, int) and not isinstance(v, bool) for v in (m, n_init))
+    if given and ints and n_init > m >= 0:
+        data["n_init"] = m
 
 
 def load_yaml_mapping(path: str | os.PathLike[str]) -> dict[str, Any]:
