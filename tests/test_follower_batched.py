@@ -292,7 +292,7 @@ def test_the_bucket_queue_finds_scipys_floats(p_fail, p_wind, drain):
             assert delta > 0.0
             want = dijkstra(mat, directed=True, indices=sources)
             got = np.empty_like(want)
-            dial(mat.indptr, mat.indices, mat.data, sources, got, delta, ring)
+            dial(mat.indptr, mat.indices, *f._costs(e, kind), sources, got, delta, ring)
             assert got.tobytes() == want.tobytes()
             assert np.isfinite(got[:, free]).all()
 

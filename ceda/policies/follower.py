@@ -203,7 +203,7 @@ class BatchedFollower:
         # only for the worlds that need an energy field
         self.enter = np.full((b, c + 1), np.inf)
         self._leave = np.zeros((b, c))
-        self._weights: dict[tuple[int, str], np.ndarray] = {}
+        self._cache: dict[tuple[int, str], Any] = {}  # per world and epoch: energy costs, CSR data
         self._steps = _FieldStore(b, n + m, c + 1)
         self._energy = _FieldStore(b, n + m, c + 1)
         self._edge_bounds(cfg)
@@ -228,8 +228,8 @@ class BatchedFollower:
             graph = env.graphs[e]
             self._graph_of[e] = graph
             self.gidx[e] = self._graphs.slot(graph)
-            self._weights.pop((e, "steps"), None)
-            self._weights.pop((e, "energy"), None)
+            for key in ("energy", "steps data", "energy data"):
+                self._cache.pop((e, key), None)
         if len(self._graphs.tables) > 2 * len(self.gidx) + 8:
             self._compact()
         self._steps.release(k)
@@ -257,21 +257,30 @@ class BatchedFollower:
 
     # ------------------------------------------------------------------ fields
 
+    def _costs(self, e: int, kind: str) -> tuple[np.ndarray, np.ndarray]:
+        """World e's per-cell leave and enter costs of ``kind``'s field: an edge u -> v
+        weighs ``leave[u] + enter[v]`` (hazard.step_field / energy_field, the same floats)."""
+        if kind == "steps":
+            return self._leave[e], self.enter[e, :-1]
+        got = self._cache.get((e, "energy"))
+        if got is None:
+            cfg = self._cfg
+            wind, signal = self._hazards(e)
+            q = np.maximum((1.0 - cfg.p_fail * signal) * (1.0 - cfg.p_wind * wind), 1e-3)
+            drain = np.where(wind, cfg.drain_wind, cfg.drain_base)
+            got = ((1.0 / q - 1.0) * drain, drain)
+            self._cache[(e, "energy")] = got
+        return got
+
     def _matrix(self, e: int, kind: str) -> sp.csr_matrix:
         """World e's reversed graph with ``kind``'s weights: the map's CSR layout with
         this world's data (the layout's matrix is shared; only its data is swapped)."""
         t = self._graphs.tables[self.gidx[e]]
-        data = self._weights.get((e, kind))
+        data = self._cache.get((e, kind + " data"))
         if data is None:
-            if kind == "steps":
-                data = self._leave[e, t.src] + self.enter[e, t.dst]
-            else:  # the same float operations as hazard.energy_field
-                cfg = self._cfg
-                wind, signal = self._hazards(e)
-                q = np.maximum((1.0 - cfg.p_fail * signal) * (1.0 - cfg.p_wind * wind), 1e-3)
-                drain = np.where(wind, cfg.drain_wind, cfg.drain_base)
-                data = ((1.0 / q - 1.0) * drain)[t.src] + drain[t.dst]
-            self._weights[(e, kind)] = data
+            leave, enter = self._costs(e, kind)
+            data = leave[t.src] + enter[t.dst]
+            self._cache[(e, kind + " data")] = data
         t.matrix.data = data
         return t.matrix
 
@@ -301,21 +310,24 @@ class BatchedFollower:
             cells = self.slot_cells[e, sl].tolist()
             targets = sorted(set(cells))
             at = {cell: i for i, cell in enumerate(targets)}
-            d = self._search(self._matrix(e, kind), targets, kind)
+            d = self._search(e, kind, targets)
             r = store.allocate(len(sl))
             store.rows[r, :-1] = d[[at[c] for c in cells]]
             store.rows[r, -1] = np.inf
             store.index[e, sl] = r
 
-    def _search(self, mat: sp.csr_matrix, targets: list[int], kind: str) -> np.ndarray:
+    def _search(self, e: int, kind: str, targets: list[int]) -> np.ndarray:
         """``float64[len(targets), C]``: SciPy's Dijkstra, or with numba the bucket queue
         (:func:`dial`), which finds the same floats ~3.5× faster on these graphs."""
         kernel = _compiled_dial()
         delta, ring = self._buckets[kind]
         if kernel is None or delta == 0.0:
-            return np.atleast_2d(dijkstra(mat, directed=True, indices=targets))
+            return np.atleast_2d(dijkstra(self._matrix(e, kind), directed=True, indices=targets))
+        layout = self._graphs.tables[self.gidx[e]].matrix
+        leave, enter = self._costs(e, kind)
         out = np.empty((len(targets), self.c))
-        kernel(mat.indptr, mat.indices, mat.data, np.asarray(targets, np.int64), out, delta, ring)
+        sources = np.asarray(targets, np.int64)
+        kernel(layout.indptr, layout.indices, leave, enter, sources, out, delta, ring)
         return out
 
     # ------------------------------------------------------------------ decisions
@@ -551,14 +563,17 @@ def dial_buckets(lightest: float, heaviest: float) -> tuple[float, int]:
 def dial(
     indptr: np.ndarray,
     indices: np.ndarray,
-    data: np.ndarray,
+    leave: np.ndarray,
+    enter: np.ndarray,
     sources: np.ndarray,
     out: np.ndarray,
     delta: float,
     ring: int,
 ) -> None:
-    """Shortest-path costs from each of ``sources`` over a CSR graph whose weights lie in
-    ``[delta, (ring - 4) * delta]``, into ``out[s]`` (Dial's bucket queue).
+    """Costs to each of ``sources`` from every node, into ``out[s]`` (Dial's bucket
+    queue), over the reversed graph in CSR form (row u lists the nodes v with an edge
+    v -> u) whose edge v -> u weighs ``leave[v] + enter[u]``, each in ``[delta, (ring - 4)
+    * delta]``: what SciPy's Dijkstra computes on the matrix with those weights.
 
     Every cost in bucket ``b`` (``[b·delta, (b+1)·delta)``) is final once the buckets
     before it are done: an edge adds at least ``delta``, so nothing in bucket ``b`` or
@@ -567,7 +582,7 @@ def dial(
     float sum is monotone in ``cost[u]``). Compiled by numba when installed; plain Python
     otherwise (what the tests run on small graphs)."""
     n = len(indptr) - 1
-    cap = len(data) + 1  # each edge is relaxed at most once, when its tail settles
+    cap = len(indices) + 1  # each edge is relaxed at most once, when its head settles
     nxt = np.empty(cap, np.int64)  # entry -> next entry of its bucket
     node = np.empty(cap, np.int64)
     head = np.empty(ring, np.int64)
@@ -591,10 +606,10 @@ def dial(
                 if done[u] or int(cost[u] * inv) != b:
                     continue  # settled already, or an entry its cost has since undercut
                 done[u] = True
-                cu = cost[u]
+                cu, eu = cost[u], enter[u]
                 for j in range(indptr[u], indptr[u + 1]):
                     v = indices[j]
-                    c = cu + data[j]
+                    c = cu + (leave[v] + eu)  # the edge's float weight, then the sum
                     if not done[v] and c < cost[v]:
                         cost[v] = c
                         k = int(c * inv) % ring
