@@ -209,8 +209,10 @@ def bench_follower(quick: bool, repeats: int) -> list[dict[str, Any]]:
 
 
 def bench_training(quick: bool, repeats: int) -> list[dict[str, Any]]:
-    """Replay sampling, gradient updates and end-to-end training steps of both presets on
-    the baseline world, and the memory of a full paper-sized replay buffer."""
+    """Replay sampling, gradient updates and end-to-end training steps of the presets
+    (``paper``, ``improved``, and ``targets``, the shipped policy's, whose collection runs
+    through the path follower) on the baseline world, and the memory of a full
+    paper-sized replay buffer."""
     import tempfile
 
     import torch
@@ -221,7 +223,7 @@ def bench_training(quick: bool, repeats: int) -> list[dict[str, Any]]:
     from ceda.agents.train import build_network, train
 
     rows = []
-    for preset in ("paper", "improved"):
+    for preset in ("paper", "improved", "targets"):
         cfg = load_preset(preset)
         buf = JointReplayBuffer(cfg.buffer_size, cfg.env.num_drones, cfg.env.obs_dim)
         rng = np.random.default_rng(0)
