@@ -304,3 +304,33 @@ def test_hgs_module_states_its_pin():
 
     assert version("pyvrp") == "0.14.1"
     assert hgs_module.PRIZE_UNIT >= 10**5
+
+
+def test_the_episode_optimum_is_reached_by_its_plan_and_bounds_the_oracle():
+    """In a deterministic world the enumeration's best η is flown exactly by a scripted
+    follower (so its timing is the world's), and no policy exceeds it."""
+    from ceda.planning.exact import PlanFollower, deterministic, episode_optimum
+
+    cfg = EnvConfig(
+        width=12,
+        height=12,
+        num_obstacles=8,
+        num_drones=1,
+        num_patients=5,
+        n_init=2,
+        spawn_interval=10,
+        t_max=12,
+        horizon=80,
+        num_wind_zones=0,
+        num_signal_zones=0,
+        decay_rate_scale=0.0,
+    )
+    assert deterministic(cfg) and not deterministic(EnvConfig())
+    for seed in range(3):
+        env = VecDroneDeliveryEnv(1, cfg, seed=[seed], autoreset=False)
+        best, plan = episode_optimum(env)
+        assert 0.0 < best <= 1.0
+        follow = run_episodes(PlanFollower({0: plan.routes}), cfg, 1, seed=seed, num_envs=1)
+        assert follow[0]["eta"] == pytest.approx(best)
+        for name in ("oracle", "pyvrp", "smart_edf"):
+            assert run_episodes(make_policy(name), cfg, 1, seed=seed)[0]["eta"] <= best + 1e-9
