@@ -33,6 +33,7 @@ TIMING = ("env_steps_per_s", "updates_per_s", "wall_s")
 
 
 def unpack(commit: str, into: Path) -> Path:
+    into.mkdir(parents=True, exist_ok=True)
     archive = into / "tree.tar"
     with archive.open("wb") as fh:
         subprocess.run(["git", "archive", commit], cwd=ROOT, stdout=fh, check=True)
