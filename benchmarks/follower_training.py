@@ -19,6 +19,7 @@ import argparse
 import csv
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -49,9 +50,9 @@ def train_once(tree: Path, pythonpath: str, episodes: int, out: Path) -> dict[st
     env = {**os.environ, "PYTHONPATH": pythonpath, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "ceda.cli.main", "train", "--preset", "targets"]
     cmd += ["--episodes", str(episodes), "--seed", "0", "--out", str(out), "--quiet"]
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), _children_cpu()
     subprocess.run(cmd, cwd=tree, env=env, check=True, capture_output=True)
-    process_s = time.perf_counter() - t0
+    process_s, cpu_s = time.perf_counter() - t0, _children_cpu() - cpu0
     rows = list(csv.DictReader((out / "episodes.csv").open()))
     last = rows[-1]
     return {
@@ -59,9 +60,18 @@ def train_once(tree: Path, pythonpath: str, episodes: int, out: Path) -> dict[st
         "updates": int(last["updates"]),
         "train_wall_s": float(last["wall_s"]),
         "process_wall_s": process_s,
+        # the whole process: imports and the final evaluation included; steadier than
+        # wall time on a shared machine
+        "process_cpu_s": cpu_s,
         "env_steps_per_s": int(last["env_steps"]) / float(last["wall_s"]),
         "episodes": [{k: v for k, v in r.items() if k not in TIMING} for r in rows],
     }
+
+
+def _children_cpu() -> float:
+    """User + system CPU seconds of the finished child processes."""
+    use = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return use.ru_utime + use.ru_stime
 
 
 def main() -> None:
@@ -86,7 +96,12 @@ def main() -> None:
         for i, name in enumerate(order):
             tree, path = variants[name]
             runs[name].append(train_once(tree, path, args.episodes, tmpd / f"run{i}"))
-            print(f"{name:<20} {runs[name][-1]['env_steps_per_s']:8.0f} env-steps/s", flush=True)
+            last = runs[name][-1]
+            print(
+                f"{name:<20} {last['env_steps_per_s']:8.0f} env-steps/s  "
+                f"{last['process_cpu_s']:6.1f} CPU s",
+                flush=True,
+            )
     first = runs["before"][0]["episodes"]
     same = all(r["episodes"] == first for rs in runs.values() for r in rs)
     summary = {
@@ -98,6 +113,8 @@ def main() -> None:
                 "median_env_steps_per_s": statistics.median(r["env_steps_per_s"] for r in rs),
                 "train_wall_s": [r["train_wall_s"] for r in rs],
                 "process_wall_s": [r["process_wall_s"] for r in rs],
+                "process_cpu_s": [r["process_cpu_s"] for r in rs],
+                "median_process_cpu_s": statistics.median(r["process_cpu_s"] for r in rs),
                 "env_steps": rs[0]["env_steps"],
                 "updates": rs[0]["updates"],
             }
@@ -106,8 +123,8 @@ def main() -> None:
     }
     base = summary["variants"]["before"]["median_env_steps_per_s"]
     for n, v in summary["variants"].items():
-        rate = v["median_env_steps_per_s"]
-        print(f"{n:<20} median {rate:8.0f}  x{rate / base:.2f}")
+        rate, cpu = v["median_env_steps_per_s"], v["median_process_cpu_s"]
+        print(f"{n:<20} median {rate:8.0f} env-steps/s  x{rate / base:.2f}   {cpu:6.1f} CPU s")
     print("identical episodes in every run:", same)
     if args.json is not None:
         from ceda.config import write_text_atomic
