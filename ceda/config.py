@@ -460,7 +460,7 @@ HARD = {
         "num_patients": 16,
         "n_init": 3,
         "spawn_interval": 40,
-        "t_max": 60,
+        "t_max": 50,
         "p_fail": 0.6,
         "num_signal_zones": 6,
         "signal_radius": 5,

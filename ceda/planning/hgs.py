@@ -54,7 +54,7 @@ from ceda.planning.routing import TIME_SCALE, RoutingError, RoutingProblem, Rout
 
 PRIZE_UNIT = 10**5  # least prize per unit of weight (raised above all routes' durations)
 _FAR = 10**6  # steps standing in for an unreachable cell
-BATTERY_ROUNDS = 4  # solves that shorten overdrawing shifts before route tails are cut
+BATTERY_ROUNDS = 2  # solves: the relaxation, then one with the overdrawing shifts shortened
 _HUGE = 2**40  # "no limit" for PyVRP's integer fields (below its MAX_VALUE)
 
 

@@ -44,7 +44,6 @@ if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
 
 SOLVERS = ("ortools", "pyvrp")
-ORACLE_SEARCH = HGSSettings(max_iterations=400, patience=100)  # the reference searches longer
 PRIZES = ("current", "expiry")
 
 
@@ -429,9 +428,9 @@ def _pyvrp(**kwargs: Any) -> RollingHorizonVRP:
 
 @register("oracle")
 def _oracle(**kwargs: Any) -> RollingHorizonVRP:
-    """The clairvoyant upper reference: the whole roster, on PyVRP with twice the online
-    search budget, dropping a patient costs the weight it will have at expiry."""
-    kwargs = {"solver": "pyvrp", "prize": "expiry", "hgs": ORACLE_SEARCH, **kwargs}
+    """The clairvoyant upper reference: the whole roster, on PyVRP with the online budget;
+    dropping a patient costs the weight it will have at expiry."""
+    kwargs = {"solver": "pyvrp", "prize": "expiry", **kwargs}
     return RollingHorizonVRP(clairvoyant=True, name="oracle", **kwargs)
 
 
