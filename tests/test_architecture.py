@@ -54,12 +54,6 @@ ALLOWED: dict[str, tuple[str, str]] = {
         "pending",
         "flight code, being rewritten by the flight work",
     ),
-    "ceda.env.core.VecDroneDeliveryEnv.step": (
-        "pending",
-        "one hot path, SPEC §2's order top to bottom; kept whole for now (the lead's call on "
-        "issue 17). benchmarks/step_split.py found no measurable cost in a seven-phase split "
-        "(docs/performance.md), so the core's owner may split it",
-    ),
 }
 
 

@@ -364,7 +364,10 @@ class VecDroneDeliveryEnv:
         return in_wind & (u < cfg.p_wind)
 
     def step(self, actions: Any) -> StepResult:
-        """Advance every world one step (the order of SPEC §2).
+        """Advance every world one step (the order of SPEC §2), as seven phases: move
+        (failures, blocks, drone conflicts), land, drain, deliver, patients (timers,
+        expiry, weights, spawns, hazards), reward, finish (observations, held worlds,
+        episode ends). The split costs nothing measurable (docs/performance.md).
 
         Cells are handled as flat indices into the padded maps (``self._flat``), so a
         flag lookup is one ``take`` and comparing two cells one integer comparison.
@@ -374,32 +377,44 @@ class VecDroneDeliveryEnv:
         a = self._check_actions(actions)
         held = self._held.copy()
         snapshot = self._snapshot(held) if _any(held) else None
-        cfg, s = self.cfg, self.state
+        landed_before = self.state.landed.copy()
+        active_before = ~landed_before
+        target, blocked, drone_hit = self._move(a, active_before)
+        landed_now, invalid, airborne = self._land(a, active_before, target)
+        in_wind, in_signal, depleted = self._drain(target, airborne)
+        delivery_value, active_p = self._deliver(target, airborne)
+        deaths = self._patients(active_p)
+        collisions = blocked.astype(np.int64) + drone_hit
+        s = self.state
+        s.obstacle_collisions += _sum(blocked, axis=1)
+        s.drone_collisions += _sum(drone_hit, axis=1)
+        s.invalid_landings += _sum(invalid, axis=1)
+        events = (active_before, in_wind, in_signal, depleted, delivery_value, collisions)
+        reward, terms, terminated, truncated = self._reward(
+            events, airborne, landed_now, invalid, deaths
+        )
+        return self._finish(held, snapshot, landed_before, reward, terms, terminated, truncated)
+
+    def _move(self, a: np.ndarray, active_before: np.ndarray) -> tuple[np.ndarray, ...]:
+        s = self.state
         obstacles_f, wind_f, signal_f = self._flat
         b, n = a.shape
         pos = s.pos
-        here = self._origin + pos[..., 1] * self._wp + pos[..., 0]  # [B, N] flat cells
-
-        # 1. landed drones do nothing
-        landed_before = s.landed.copy()
-        active_before = ~landed_before
+        here = self._origin + pos[..., 1] * self._wp + pos[..., 0]
         moving = active_before & (a < _LAND)
-        # 2. stochastic move failures where the drone is (independent draws)
         fail = self._move_failures(signal_f[here], wind_f[here])
         attempt = moving & ~fail
         target = here + self._move_flat[a] * attempt
-        # 3. off-grid or obstacle: blocked, one obstacle collision
-        blocked = attempt & obstacles_f[target]  # padding marks off-grid
+        blocked = attempt & obstacles_f[target]
         target = np.where(blocked, here, target)
-        # 4. same target cell or swapped cells: both stay, one collision each
-        if n == 2:  # one pair: a single check settles it
+        if n == 2:
             t0, t1 = target[:, 0], target[:, 1]
             hit = (
                 active_before[:, 0]
                 & active_before[:, 1]
                 & ((t0 == t1) | ((t0 == here[:, 1]) & (t1 == here[:, 0])))
             )
-            drone_hit = hit[:, None] & active_before  # a hit needs both airborne
+            drone_hit = hit[:, None] & active_before
             target = np.where(drone_hit, here, target)
         elif n > 1:
             drone_hit = np.zeros((b, n), dtype=bool)
@@ -409,7 +424,7 @@ class VecDroneDeliveryEnv:
                 & (target[:, None, :] == here[:, :, None])
                 & pair
             )
-            for _ in range(n):  # a drone sent back can block the one behind it
+            for _ in range(n):
                 same = (target[:, :, None] == target[:, None, :]) & pair
                 conflict = _any(same | swap, axis=2)
                 if not _any(conflict, axis=None):
@@ -421,31 +436,38 @@ class VecDroneDeliveryEnv:
             drone_hit = np.zeros((b, n), dtype=bool)
         moved = target != here
         s.pos = pos + ACTION_DELTAS[a] * moved[..., None]
-        # 5. LAND on the own landing zone lands; anywhere else is invalid
+        return target, blocked, drone_hit
+
+    def _land(self, a: np.ndarray, active_before: np.ndarray, target: np.ndarray) -> tuple:
+        s = self.state
         land_cmd = active_before & (a == _LAND)
         on_zone = target == self._zone_flat
         landed_now = land_cmd & on_zone
         invalid = land_cmd & ~on_zone
         s.landed |= landed_now
-        airborne = ~s.landed
-        # 6. battery drain by the end-of-move cell
+        return landed_now, invalid, ~s.landed
+
+    def _drain(self, target: np.ndarray, airborne: np.ndarray) -> tuple:
+        cfg, s = self.cfg, self.state
+        _, wind_f, signal_f = self._flat
         in_wind = wind_f[target]
         in_signal = signal_f[target]
         drain = np.where(in_wind, cfg.drain_wind, cfg.drain_base) * airborne
         had_charge = s.battery > 0
         s.battery = np.maximum(s.battery - drain, 0.0)
-        depleted = had_charge & (s.battery <= 0)
-        # 7. deliveries: an airborne drone on an active patient's cell
+        return in_wind, in_signal, had_charge & (s.battery <= 0)
+
+    def _deliver(self, target: np.ndarray, airborne: np.ndarray) -> tuple:
+        cfg, s = self.cfg, self.state
         cell = s.roster.cell
-        patient = self._origin + cell[..., 1] * self._wp + cell[..., 0]  # [B, M]
+        patient = self._origin + cell[..., 1] * self._wp + cell[..., 0]
         active_p = s.status == _ACTIVE
         on_patient = (
             (target[:, :, None] == patient[:, None, :])
             & airborne[:, :, None]
             & active_p[:, None, :]
-        )  # [B, N, M]
+        )
         served = _any(on_patient, axis=1)
-        # the monotone rule pays the running minimum of w·t_rem/T_max (SPEC §4)
         value = s.value if cfg.monotone_delivery else s.weight * s.timer / cfg.t_max
         delivery_value = _sum(on_patient * value[:, None, :], axis=2)
         if _any(served, axis=None):
@@ -454,8 +476,10 @@ class VecDroneDeliveryEnv:
             s.delivered_survival[served] = s.survival[served]
             s.timer[served] = 0
             active_p = active_p & ~served
-        # 8. timers, expiry, weights, spawning, hazards
-        still = active_p
+        return delivery_value, active_p
+
+    def _patients(self, still: np.ndarray) -> np.ndarray:
+        cfg, s = self.cfg, self.state
         s.timer -= still
         expired = still & (s.timer <= 0)
         deaths = _sum(expired, axis=1)
@@ -470,34 +494,32 @@ class VecDroneDeliveryEnv:
         due = s.t % cfg.hazard_refresh == 0
         if _any(due):
             self._refresh_hazards(due.nonzero()[0])
-        # collision counters
-        collisions = blocked.astype(np.int64) + drone_hit
-        s.obstacle_collisions += _sum(blocked, axis=1)
-        s.drone_collisions += _sum(drone_hit, axis=1)
-        s.invalid_landings += _sum(invalid, axis=1)
+        return deaths
 
-        # reward (SPEC §4)
+    def _reward(self, events: tuple, airborne, landed_now, invalid, deaths) -> tuple:
+        cfg, s = self.cfg, self.state
+        active_before, in_wind, in_signal, depleted, delivery_value, collisions = events
+        b, n = airborne.shape
         dist_now = self._target_distance()
         pos = s.pos
         if n == 2:
-            sep = _sum(np.abs(pos[:, 0] - pos[:, 1]), axis=-1)  # [B]
+            sep = _sum(np.abs(pos[:, 0] - pos[:, 1]), axis=-1)
             near = sep < cfg.reward.close_radius
-            close = near[:, None] & airborne[:, ::-1]  # the other drone is airborne
+            close = near[:, None] & airborne[:, ::-1]
         elif n > 1:
             sep = np.abs(pos[:, :, None, :] - pos[:, None, :, :]).sum(-1)
             others = airborne[:, None, :] & self._not_self
             close = ((sep < cfg.reward.close_radius) & others).any(axis=2)
         else:
             close = np.zeros((b, n), dtype=bool)
-        # 9. termination (before the reward: the optional abandonment term needs it)
         terminated = _all(s.landed, axis=1) | _any(s.battery <= 0, axis=1)
         truncated = (s.t >= cfg.horizon) & ~terminated
         if _any(terminated):
-            left = _sum(s.status <= _ACTIVE, axis=1)  # pending or active
+            left = _sum(s.status <= _ACTIVE, axis=1)
             abandoned = np.where(terminated, left, 0)
         else:
             abandoned = np.zeros(b, dtype=np.int64)
-        events = StepEvents(
+        ev = StepEvents(
             active_before=active_before,
             in_wind=in_wind,
             in_signal=in_signal,
@@ -513,18 +535,20 @@ class VecDroneDeliveryEnv:
             deaths=deaths,
             abandoned=abandoned,
         )
-        reward, terms = compute_reward(cfg.reward, events, n)
+        reward, terms = compute_reward(cfg.reward, ev, n)
         s.dist_prev = dist_now
+        return reward, terms, terminated, truncated
 
-        # observations: landed drones keep the observation of the step they landed on
+    def _finish(self, held, snapshot, landed_before, reward, terms, terminated, truncated):
+        cfg, s = self.cfg, self.state
+        b = reward.shape[0]
         frozen = _any(landed_before, axis=None)
         if frozen:
             prev = self._obs[landed_before]
         self._builder.build(s, self._obs, self._grids)
         if frozen:
             self._obs[landed_before] = prev
-
-        if snapshot is not None:  # finished worlds waiting for reset() do not move
+        if snapshot is not None:
             self._restore(held, snapshot)
             reward[held] = 0.0
             for term in terms.values():
@@ -532,7 +556,6 @@ class VecDroneDeliveryEnv:
             terminated[held] = False
             truncated[held] = False
         done = terminated | truncated
-
         info: dict[str, Any] = {
             "reward_terms": terms,
             "held": held,
