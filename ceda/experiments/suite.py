@@ -233,7 +233,9 @@ def table_rows(doc: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
 def write_document(path: Path, doc: dict[str, Any]) -> None:
     from ceda.experiments.jobs import plain
 
-    write_text_atomic(path, json.dumps(plain(doc), indent=1, allow_nan=False) + "\n")
+    # one line per (scenario, policy) record list would still be megabytes: compact JSON;
+    # benchmarks/suite_table.py renders what people read
+    write_text_atomic(path, json.dumps(plain(doc), separators=(",", ":"), allow_nan=False) + "\n")
 
 
 def load_document(path: str | Path) -> dict[str, Any]:
