@@ -7,7 +7,9 @@ no longer fits before the horizon, commits to returning and lands on arrival. Th
 airborne drones claim patients greedily, best (drone, patient) pair first under the rule,
 so no two drones chase one patient; a pair is feasible only if the drone can reach the
 patient and still get home. A drone left without a claim waits near its idle point while
-patients are still to come, and goes home to land once none are.
+patients are still to come, and goes home to land once none are. Every world decides at
+once (:class:`ceda.policies.follower.BatchedFollower`); the per-world functions below
+(``FieldCache``, ``drive``, ``must_return``) fly the ``vrp`` planners' routes.
 
 Rules (lower key is better):
 ``edf``  earliest deadline: ``(t_rem, cost)``;
