@@ -3,19 +3,22 @@
 The same decisions as the per-world functions of :mod:`ceda.policies.schedulers`
 (:func:`~ceda.policies.schedulers.drive`, :func:`~ceda.policies.schedulers.must_return`)
 and the target executor's separation rule, bit for bit, with NumPy over worlds and drones
-instead of Python over worlds (``tests/test_follower_batched.py`` keeps the per-world
-code as the reference and compares every action). What makes it fast:
+instead of Python over worlds (``tests/test_follower_batched.py`` runs the frozen
+per-world code, :mod:`ceda.policies.follower_reference`, side by side and compares every
+move; timings in docs/performance.md, "Path follower"). What makes it fast:
 
 * the hazard-aware fields (expected steps, expected energy; :mod:`ceda.planning.hazard`)
   of every world live in one pool of rows, indexed by (world, target slot): slot ``i < N``
   is drone i's landing zone, slot ``N + j`` roster patient j. A row is computed (SciPy's
   Dijkstra on the same graph and weights as :class:`~ceda.planning.hazard.CostField`) the
   first time a decision reads it after the world's hazards, map or that patient's cell
-  changed, so a target nobody flies to costs nothing;
-* the battery rule reads the exact expected cost home only where bounds from the
-  breadth-first distance cannot settle it (``hops × lightest edge ≤ cost ≤ hops ×
-  heaviest edge``, with rounding slack, through the rule's monotone formula): a drone
-  far from its reserve and from the horizon needs no energy field at all;
+  changed, so a target nobody flies to costs nothing; with numba installed the rows come
+  from a compiled bucket queue (:func:`dial`) instead, the same floats ~3× faster;
+* the battery rule (and the smart baselines' battery and horizon tests of a claim,
+  :meth:`cost_bounds`) reads an exact field only where bounds from the breadth-first
+  distance cannot settle it (``hops × lightest edge ≤ cost ≤ hops × heaviest edge``,
+  with rounding slack, through the rule's monotone formula): a drone far from its
+  reserve and from the horizon needs no energy field at all;
 * the give-way and separation rules run over the drones in their fixed order, each
   drone's test vectorized over the worlds.
 """
@@ -318,7 +321,7 @@ class BatchedFollower:
 
     def _search(self, e: int, kind: str, targets: list[int]) -> np.ndarray:
         """``float64[len(targets), C]``: SciPy's Dijkstra, or with numba the bucket queue
-        (:func:`dial`), which finds the same floats ~3.5× faster on these graphs."""
+        (:func:`dial`), which finds the same floats ~3× faster on these graphs."""
         kernel = _compiled_dial()
         delta, ring = self._buckets[kind]
         if kernel is None or delta == 0.0:
