@@ -206,3 +206,17 @@ def test_evaluate_suite_bad_names_exit_2(args, message):
     result = runner.invoke(app, ["evaluate", *args])
     assert result.exit_code == 2, result.output
     assert message in result.output
+
+
+def test_reproduce_adds_the_hard_suite_section(tmp_path):
+    out = tmp_path / "rep"
+    args = ["reproduce", "--out", str(out), "--quick", "--only", "hard", "--episodes", "1"]
+    result = runner.invoke(app, [*args, "--set", "env.horizon=20", "--workers", "1"])
+    assert result.exit_code == 0, result.output
+    report = (out / "report.md").read_text()
+    section = report[report.index("## 11. The hard suite") :]
+    assert "oracle − best online" in section and "| pyvrp |" in section
+    rows = (out / "hard_suite.csv").read_text().splitlines()
+    assert len(rows) == 1 + 5 * 10  # header, 5 scenarios x 10 policies
+    # the shipped network cannot play these worlds: a note names the sizes
+    assert "num_patients: checkpoint has 8, config needs 20" in report

@@ -93,7 +93,7 @@ def reproduce_cmd(
         str | None,
         typer.Option(
             help="Comma-separated subset: baselines, stress, ablation, curves, trajectory, "
-            "fleet, stats."
+            "fleet, stats, hard."
         ),
     ] = None,
     fleet_policy: Annotated[

@@ -24,7 +24,7 @@ from ceda.config import PAPER_SCENARIOS, EnvConfig, apply_overrides
 from ceda.env.observation import ABLATION_GROUPS
 from ceda.errors import CedaError
 
-EXPERIMENTS = ("baselines", "stress", "ablation", "curves", "trajectory", "fleet", "stats")
+EXPERIMENTS = ("baselines", "stress", "ablation", "curves", "trajectory", "fleet", "stats", "hard")
 BASELINE_POLICIES = (
     "random",
     "naive_nnpw",
@@ -450,6 +450,10 @@ def build_plan(opts: Options) -> Plan:
                 f"{', '.join(map(str, missing))} need their own checkpoints "
                 "(--fleet-policy N=CHECKPOINT)."
             )
+    if "hard" in experiments:  # the hard suite, beyond the paper (ceda.experiments.suite)
+        from ceda.experiments.suite import hard_jobs
+
+        jobs += hard_jobs(opts, learned, notes)
     if opts.overrides:
         notes.append(
             "Every scenario was changed by --set "

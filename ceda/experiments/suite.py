@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -299,3 +300,41 @@ def rich_table(doc: dict[str, Any]) -> Any:
     for row in rows:
         table.add_row(*row)
     return table
+
+
+# --------------------------------------------------------------------------- reproduce
+
+# what `ceda reproduce` runs on the hard suite: the floors, every online policy, the oracle
+HARD_POLICIES = ("random", "random_targets", *ONLINE, REFERENCE)
+
+
+def hard_jobs(opts: Any, learned: Any, notes: list[str]) -> list[Job]:
+    """The ``hard`` experiment of ``ceda reproduce``: :data:`HARD_POLICIES` (and the
+    learned policy where its input size fits the world) on every hard scenario, with the
+    reproduction's episodes, seeds, chunks and ``--set`` overrides."""
+    from ceda.config import HARD_SCENARIOS
+    from ceda.experiments.definitions import episode_jobs, heuristic, scenario_config
+    from ceda.policies.resolve import resolve_policy
+
+    jobs: list[Job] = []
+    unfit: list[str] = []
+    for scenario in HARD_SCENARIOS:
+        cfg = scenario_config(scenario, opts.overrides)
+        refs = [heuristic(p) for p in HARD_POLICIES]
+        if learned is not None:
+            try:
+                resolve_policy(learned.spec, cfg)
+                refs.insert(0, learned.ref())
+            except CedaError as exc:
+                sizes = re.findall(
+                    r"num_(?:drones|patients): checkpoint has \d+, config needs \d+", str(exc)
+                )
+                unfit.append(f"{scenario} ({'; '.join(sizes) or exc})")
+        for ref in refs:
+            jobs += episode_jobs("hard", scenario, cfg, ref, opts)
+    if unfit:
+        notes.append(
+            f"The learned policy {learned.spec!r} is not in the hard-suite section where its "
+            "input size does not fit the world: " + "; ".join(unfit) + "."
+        )
+    return jobs

@@ -12,6 +12,7 @@ from ceda.experiments.report.ablation import section_ablation
 from ceda.experiments.report.baselines import section_baselines
 from ceda.experiments.report.common import Report, flat_record, records_of, write_csv
 from ceda.experiments.report.fleet import section_fleet
+from ceda.experiments.report.hard import section_hard
 from ceda.experiments.report.paper import section_paper
 from ceda.experiments.report.run_info import section_setup
 from ceda.experiments.report.stats import section_stats
@@ -46,6 +47,7 @@ def write_report(
     section_fleet(rep)
     section_stats(rep)
     section_paper(rep)
+    section_hard(rep)
     # every episode behind every table, one row each
     rows, cols = [], ["experiment", "scenario", "policy", "episode_seed"]
     for job in sorted(plan.jobs, key=lambda j: (j.group, j.seeds)):
