@@ -301,3 +301,27 @@ def test_the_bucket_queue_steps_aside_where_an_edge_may_weigh_nothing():
     assert dial_buckets(0.0, 1.0) == (0.0, 0)  # drain_base = 0: SciPy's Dijkstra then
     assert dial_buckets(1.0, 2.29) == (1.0, 6)
     assert dial_buckets(0.1, 0.55)[0] == 0.0625  # a power of two, exact bucket bounds
+
+
+def test_a_follower_moved_to_a_world_with_other_rules_starts_over():
+    # the same shapes, dearer moves: the weights and the battery rule's bounds must follow
+    # the new config, not the one the follower first saw (with the calm world's bounds,
+    # the drone caught in the storm would be "certainly" fine)
+    calm = quiet_config(p_fail=0.0, p_wind=0.0)
+    rough = calm.replace(p_fail=0.95, p_wind=0.95)
+    f = BatchedFollower()
+    for cfg in (calm, rough):
+        env = VecDroneDeliveryEnv(1, cfg, seed=0, autoreset=False)
+        set_drones(env, (0, 3), (9, 6))
+        for x, y in ((0, 3), (0, 4), (1, 3), (0, 2)):
+            set_zone(env, "wind", x, y)
+            set_zone(env, "signal", x, y)
+        env.state.battery[0] = (3.5, 3.5)
+        f.sync(env)
+        here = env.state.pos[..., 1] * cfg.width + env.state.pos[..., 0]
+        got = f.must_return(env, here, np.ones((1, 2), bool), reference.SAFETY, reference.MARGIN)
+        zones = env.zones[:, 1] * cfg.width + env.zones[:, 0]
+        home = reference.home_costs(*reference.RefFieldCache().get(env, 0), zones, here[0])
+        want = reference.must_return(env, 0, *home, reference.SAFETY, reference.MARGIN)
+        np.testing.assert_array_equal(got[0], want)
+        assert got[0].tolist() == ([True, False] if cfg is rough else [False, False])

@@ -146,6 +146,7 @@ class BatchedFollower:
 
     def __init__(self) -> None:
         self._shape: tuple[int, int, int, int] | None = None
+        self._cfg: EnvConfig | None = None
 
     # ------------------------------------------------------------------ bookkeeping
 
@@ -165,8 +166,9 @@ class BatchedFollower:
         s, cfg = env.state, env.cfg
         b, n = s.pos.shape[:2]
         m, c = s.status.shape[1], cfg.width * cfg.height
-        if self._shape != (b, n, m, c):
-            self._allocate(env, b, n, m, c)
+        if self._shape != (b, n, m, c) or (cfg is not self._cfg and cfg != self._cfg):
+            self._allocate(env, b, n, m, c)  # the weights, bounds and zones follow cfg
+        self._cfg = cfg
         changed = self._stale.copy()
         self._stale[:] = False
         graphs, mine = env.graphs, self._graph_of
