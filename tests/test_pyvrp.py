@@ -334,3 +334,19 @@ def test_the_episode_optimum_is_reached_by_its_plan_and_bounds_the_oracle():
         assert follow[0]["eta"] == pytest.approx(best)
         for name in ("oracle", "pyvrp", "smart_edf"):
             assert run_episodes(make_policy(name), cfg, 1, seed=seed)[0]["eta"] <= best + 1e-9
+
+
+def test_slack_prefers_the_plan_with_time_to_spare():
+    """One drone at x=5, patients at x=7 (A) and x=0 (B, closing at step 10), home x=0.
+    A then B is shorter (B at step 9, 1 to spare); B then A arrives everywhere with at
+    least 5 to spare. ``slack=2`` must choose the second, no slack the first."""
+    xs = np.array([5, 0, 7, 0], dtype=float)
+    d = np.abs(xs[:, None] - xs[None, :])
+    problem = line_problem(
+        travel=d, energy=d * 0.1, close=np.array([20.0, 10.0]), penalty=np.array([1.0, 1.0])
+    )
+    assert solve_hgs(problem).routes == [[0, 1]]
+    res = solve_hgs(problem, HGSSettings(slack=2.0))
+    assert res.routes == [[1, 0]] and res.arrival == [[5.0, 12.0]]
+    with pytest.raises(RoutingError, match="slack"):
+        HGSSettings(slack=-1.0)

@@ -69,8 +69,14 @@ class HGSSettings:
     time_limit_ms: float = 1000.0
     seed: int = 0
     penalty: float = 10.0  # per unit of time warp or excess distance, in prize units
+    # steps to spare that earn a bonus (0: off, the default). Measured on calibration seeds
+    # 1000-1009 with 5 steps: oracle η +0.024 on golden_hour, -0.004 on surge, -0.027 on
+    # blackout (pyvrp +0.015 / -0.004 / -0.014): no clear gain, so off
+    slack: float = 0.0
 
     def __post_init__(self) -> None:
+        if not isinstance(self.slack, (int, float)) or not 0 <= self.slack < 1e6:
+            raise RoutingError(f"slack = {self.slack!r} must be a number of steps >= 0")
         for name in ("max_iterations", "patience", "seed"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
@@ -138,8 +144,8 @@ class ScaledProblem:
         energy = _scaled(problem.energy, energy_scale)
         excess = np.maximum(energy - travel, 0) if by_time else energy
         end_by = np.floor(np.maximum(problem.end_by, 0.0) * TIME_SCALE).astype(np.int64)
-        # one unit of weight outweighs every route's duration together
-        unit = max(PRIZE_UNIT, int(np.minimum(end_by, _FAR * TIME_SCALE).sum()) + 1)
+        # one unit of weight outweighs every route's duration and every slack bonus together
+        unit = max(PRIZE_UNIT, 2 * int(np.minimum(end_by, _FAR * TIME_SCALE).sum()) + 1)
         return cls(
             travel=travel,
             excess=excess,
@@ -223,7 +229,7 @@ def solve_hgs(
     )
     if not use or not served:
         return result
-    model = _Model(sc, use, served, v)
+    model = _Model(sc, use, served, v, settings.slack)
     warm = None
     if initial is not None:
         slot = {j: c for c, j in enumerate(served)}
@@ -270,8 +276,10 @@ class _Model:
     """The PyVRP data of one problem (feasible vehicles ``use``, possible patients
     ``served``, renumbered: starts, ends, then clients)."""
 
-    def __init__(self, sc: ScaledProblem, use: list[int], served: list[int], v: int) -> None:
-        from pyvrp import Client, Depot, Location
+    def __init__(
+        self, sc: ScaledProblem, use: list[int], served: list[int], v: int, slack: float = 0.0
+    ) -> None:
+        from pyvrp import Client, ClientGroup, Depot, Location
 
         self.sc, self.use, u = sc, use, len(use)
         keep = [*use, *(v + k for k in use), *(2 * v + j for j in served)]
@@ -288,16 +296,43 @@ class _Model:
         home = self.dur[:, u : 2 * u].copy()
         self.dur[:, u : 2 * u] = 0
         latest = (sc.end_by[use][None, :] - home[2 * u :]).max(axis=1)
+        late = [int(min(sc.close[j], latest[c])) for c, j in enumerate(served)]
         self.clients = [
             Client(
                 location=2 * u + c,
                 tw_early=int(sc.open[j]),
-                tw_late=int(min(sc.close[j], latest[c])),
+                tw_late=late[c],
                 prize=int(sc.prize[j]),
                 required=False,
             )
             for c, j in enumerate(served)
         ]
+        # slack: a second, mutually exclusive copy of each patient whose window closes
+        # ``slack`` steps earlier earns a small bonus, so among plans of equal weight the
+        # search prefers arriving with time to spare (expected steps are expectations)
+        self.base = list(range(len(served)))  # client -> its patient's first client
+        self.groups = []
+        margin = round(slack * TIME_SCALE)
+        weight = sum(int(sc.prize[j]) for j in served) or 1
+        if margin > 0:
+            for c, j in enumerate(served):
+                if late[c] - margin < sc.open[j]:
+                    continue
+                bonus = sc.prize_unit * int(sc.prize[j]) // (2 * weight)
+                self.base.append(c)
+                self.clients.append(
+                    Client(
+                        location=2 * u + c,
+                        tw_early=int(sc.open[j]),
+                        tw_late=late[c] - margin,
+                        prize=int(sc.prize[j]) + bonus,
+                        required=False,
+                        group=len(self.groups),
+                    )
+                )
+                self.groups.append(ClientGroup([c, len(self.clients) - 1], required=False))
+        for g, group in enumerate(self.groups):
+            self.clients[group.clients[0]] = _with_group(self.clients[group.clients[0]], g)
         self.locations = [Location(0.0, 0.0) for _ in keep]  # unused: matrices are given
         self.depots = [Depot(location=i) for i in range(2 * u)]
 
@@ -326,7 +361,13 @@ class _Model:
             for r, k in enumerate(self.use)
         ]
         data = ProblemData(
-            self.locations, self.clients, self.depots, types, [self.dist], [self.dur]
+            self.locations,
+            self.clients,
+            self.depots,
+            types,
+            [self.dist],
+            [self.dur],
+            self.groups,
         )
         initial = None
         if warm is not None and any(warm):
@@ -349,7 +390,8 @@ class _Model:
         routes: list[list[int]] = [[] for _ in range(u)]
         if res.best.is_feasible():
             for route in res.best.routes():
-                routes[route.vehicle_type()] = [a.idx for a in route.schedule()[1:-1]]
+                visits = [self.base[a.idx] for a in route.schedule()[1:-1]]
+                routes[route.vehicle_type()] = visits
         return routes
 
 
@@ -362,6 +404,20 @@ def _params(settings: HGSSettings, unit: int) -> Any:
 
     pen = float(settings.penalty) * unit
     return SolveParams(penalty=PenaltyParams(min_penalty=pen, max_penalty=pen))
+
+
+def _with_group(client: Any, group: int) -> Any:
+    """A copy of a PyVRP client in ``group``."""
+    from pyvrp import Client
+
+    return Client(
+        location=client.location,
+        tw_early=client.tw_early,
+        tw_late=client.tw_late,
+        prize=client.prize,
+        required=False,
+        group=group,
+    )
 
 
 def _cut(sc: ScaledProblem, k: int, route: list[int], v: int) -> list[int]:

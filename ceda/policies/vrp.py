@@ -44,6 +44,8 @@ if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
 
 SOLVERS = ("ortools", "pyvrp")
+# a solve stopped by its time limit before it found any plan (PyVRP's guard, OR-Tools' limit)
+TIMEOUTS = ("timeout", "ROUTING_FAIL_TIMEOUT")
 PRIZES = ("current", "expiry")
 
 
@@ -104,7 +106,7 @@ class RollingHorizonVRP:
         self.plan_times: list[float] = []  # seconds, one per re-plan (fields, model, solve)
         self.decisions = 0  # world-steps with an airborne drone
         self.failed = 0  # solves that raised or found no solution (the plan was kept)
-        self.timeouts = 0  # PyVRP solves stopped by the time guard (the plan was kept)
+        self.timeouts = 0  # solves stopped by the time limit with no plan (the plan was kept)
         self.fallbacks = 0  # re-plans that kept the previous plan (failed + timeouts)
         self.limit_hits = 0  # OR-Tools solves stopped by the time limit (timing-dependent)
         self._fields = FieldCache()
@@ -238,17 +240,17 @@ class RollingHorizonVRP:
             result = self._solve(problem, vehicles, patients, previous)
         except Exception:  # a solver bug must not end an evaluation: keep the plan
             result = None
+        if result is not None and result.solve_s > 0:
+            self.solve_times.append(result.solve_s)  # every solver call, whatever it found
         if result is None or not result.found:
             self.fallbacks += 1
-            if result is not None and result.status == "timeout":
+            if result is not None and result.status in TIMEOUTS:
                 self.timeouts += 1
             else:
                 self.failed += 1
             self._routes[e] = previous
             self.plan_times.append(time.perf_counter() - t0)
             return
-        if result.solve_s > 0:
-            self.solve_times.append(result.solve_s)
         self.limit_hits += result.hit_limit
         for k, d in enumerate(vehicles):
             self._routes[e][d] = [int(patients[j]) for j in result.routes[k]]
