@@ -186,7 +186,7 @@ def test_bench_quick_runs_every_section_and_writes_json(tmp_path):
     r = runner.invoke(app, ["bench", "--quick", "--json", str(out)])
     assert r.exit_code == 0, r.output
     data = json.loads(out.read_text())
-    assert set(data["sections"]) == {"env", "policies", "training", "evaluation"}
+    assert set(data["sections"]) == {"env", "policies", "follower", "training", "evaluation"}
     names = [row["name"] for rows in data["sections"].values() for row in rows]
     assert "paper: gradient update" in names and "policy smart_edf" in names
     assert all(row["median"] > 0 for rows in data["sections"].values() for row in rows)

@@ -77,9 +77,10 @@ def test_vec_env_has_one_env_per_drone_and_copy():
 
 
 def test_landed_drones_stay_so_no_black_death_is_needed():
-    # drone 0 lands at once while drone 1 keeps flying until the horizon: SuperSuit
-    # raises if an agent leaves early, and the truncation must reach SB3 as a timeout
-    vec = ex.make_vec_env(SMALL, copies=1, seed=0)
+    # drone 0 lands at once (it starts on its zone here) while drone 1 keeps flying until
+    # the horizon: SuperSuit raises if an agent leaves early, and the truncation must reach
+    # SB3 as a timeout
+    vec = ex.make_vec_env(SMALL.replace(start_cells="zones"), copies=1, seed=0)
     vec.reset()
     done = np.zeros(2, bool)
     for t in range(SMALL.horizon):
@@ -97,9 +98,9 @@ def test_landed_drones_stay_so_no_black_death_is_needed():
 
 
 def test_terminated_episode_is_not_a_timeout():
-    # all drones land on the step the horizon is reached: a true terminal, through which
-    # SB3 must not bootstrap
-    vec = ex.make_vec_env(SMALL.replace(horizon=1), copies=1, seed=0)
+    # all drones (on their zones here) land on the step the horizon is reached: a true
+    # terminal, through which SB3 must not bootstrap
+    vec = ex.make_vec_env(SMALL.replace(horizon=1, start_cells="zones"), copies=1, seed=0)
     vec.reset()
     _, rewards, done, infos = vec.step(np.array([Action.LAND, Action.LAND]))
     assert done.all() and all(i["TimeLimit.truncated"] is False for i in infos)
