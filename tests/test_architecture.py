@@ -42,18 +42,6 @@ ALLOWED: dict[str, tuple[str, str]] = {
         "the training loop; split into named phases once the learning issues settle the "
         "trainer's shape (issue 17), bit-identical against a recorded run",
     ),
-    "ceda.cli.fly.register": (
-        "pending",
-        "holds fly_cmd (below); the flight CLI is being rewritten with the flight code",
-    ),
-    "ceda.cli.fly.register.fly_cmd": (
-        "pending",
-        "`ceda fly`: option list plus a 130-line body; being rewritten with the flight code",
-    ),
-    "ceda.flight.sitl.TestVehicle._send": (
-        "pending",
-        "flight code, being rewritten by the flight work",
-    ),
 }
 
 

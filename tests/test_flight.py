@@ -248,15 +248,16 @@ def _fly(condition: str = "nominal", seed: int = 0, **kw):
 
 
 def test_nominal_episode_lands_both_and_the_world_is_authoritative():
-    log, be = _fly(sync_tolerance_m=2.0)  # the `ceda fly` default: the world waits
+    log, be = _fly()  # the `ceda fly` default: the paced world
     assert log.aborted is None
     # the world decided every cell: flying it changes nothing in its metrics
     assert log.record == run_episodes(make_policy("smart_edf"), EnvConfig(), 1, seed=0)[0]
     assert log.record["landed_all"] == 1.0
     assert all(v.on_ground and not v.armed for v in be.vehicles)
     s = log.summary()
-    # the calibrated vehicle, world held at 2 m: ~2 m on average (PX4 SITL: 2.1 m)
-    assert 0.5 < s["tracking_mean_m"] < 3.0 and s["tracking_max_m"] < 6.0
+    # the world steps when the vehicles are nearer its next cells: about a metre
+    assert 0.2 < s["tracking_mean_m"] < 1.5 and s["tracking_max_m"] < 5.0
+    assert 0.0 < log.wait_ticks < log.ticks and set(log.held_why) <= {"pace", "lag"}
     assert s["world_landed_all"] == 1.0 and s["vehicles_landed"] == 1.0
     names = [e["event"] for e in log.events]
     for phase in ("arm", "takeoff", "offboard", "reposition", "loop", "land", "down"):
@@ -276,7 +277,7 @@ def test_kinematic_backend_is_deterministic_per_seed():
 
 
 def test_delay_condition_applies_actions_three_ticks_late():
-    log, _ = _fly("delay", max_ticks=40)
+    log, _ = _fly("delay", max_ticks=40, pacing="fixed")
     a = log.arrays()
     assert (a["applied"][:3] == -1).all()  # the queue fills: hover, world not stepped
     assert a["env_step"][:3].tolist() == [0, 0, 0]
@@ -285,13 +286,13 @@ def test_delay_condition_applies_actions_three_ticks_late():
 
 
 def test_sync_tolerance_holds_the_world_for_the_vehicles():
-    log, _ = _fly(max_ticks=80, sync_tolerance_m=1.0)
+    log, _ = _fly(max_ticks=80, pacing="hold", setpoints="cell", sync_tolerance_m=1.0)
     assert log.aborted is None and log.wait_ticks > 0
     assert log.arrays()["env_step"][-1] == log.ticks - log.wait_ticks
 
 
 def test_cut_episode_returns_home_and_scores_the_world_as_it_stands():
-    log, be = _fly(max_ticks=50)
+    log, be = _fly(max_ticks=50, pacing="fixed")
     assert log.aborted is None and log.ticks == 50
     assert log.record["steps"] == 50
     # the world did not land them (its episode was cut); the vehicles are down: both said
@@ -379,7 +380,7 @@ def test_cancellation_lands_both_before_it_propagates():
 
 
 def test_altitude_step_separates_the_vehicles_in_3d():
-    log, _ = _fly(max_ticks=40, altitude_step_m=1.5, sync_tolerance_m=2.0)
+    log, _ = _fly(max_ticks=40, altitude_step_m=1.5)
     heights = log.arrays()["actual"][10:, :, 2]
     assert np.allclose(heights.mean(axis=0), [5.0, 6.5], atol=0.2)
     assert log.min_separation_m >= 1.0  # 3-D: never closer than (nearly) the step
@@ -409,15 +410,66 @@ def test_path_predictor_follows_the_target_choice():
 
     cfg = EnvConfig()
     env = VecDroneDeliveryEnv(1, cfg, seed=[0], autoreset=False)
-    pred = PathPredictor(6)
+    pred = PathPredictor(30)
     active = int(np.flatnonzero(env.state.status[0] == 1)[0])
     cells = pred.predict(env, np.array([active, cfg.num_patients]), two_level=True)
-    assert cells.shape == (2, 7, 2)
+    assert cells.shape == (2, 31, 2)
     assert (cells[:, 0] == env.state.pos[0]).all()
     steps = np.abs(np.diff(cells[0], axis=0)).sum(axis=1)
-    assert (steps == 1).all()  # one 4-neighbour cell per world step, towards the patient
-    assert (cells[1] == cells[1, 0]).all()  # waiting near the zone: nothing to lead along
-    assert (pred.predict(env, np.array([0, 0]), two_level=False) == env.state.pos[0][:, None]).all()
+    patient = env.state.roster.cell[0, active]
+    arrive = int(np.argmax((cells[0] == patient).all(axis=1)))
+    # one 4-neighbour cell per world step towards the patient, then it stays there
+    assert arrive > 0 and (steps[:arrive] == 1).all() and (steps[arrive:] == 0).all()
+    # waiting: to its zone breadth first, then off it and back (the executor's hover rule)
+    zone = np.array(cfg.zones[1])
+    hops = np.abs(cells[1] - zone).sum(axis=1)
+    k = int(np.argmax(hops == 0))
+    assert k == hops[0] and (np.diff(hops[: k + 1]) == -1).all()
+    assert (hops[k:] <= 1).all() and (np.abs(np.diff(cells[1, k:], axis=0)).sum(axis=1) == 1).all()
+    still = pred.predict(env, np.array([0, 0]), two_level=False)
+    assert (still == env.state.pos[0][:, None]).all()
+
+
+def test_pilot_knows_the_next_move_and_hedges_the_path_by_the_odds():
+    from ceda.env.core import VecDroneDeliveryEnv
+    from ceda.flight.pilot import Pilot
+    from ceda.policies.resolve import resolve_policy
+
+    cfg = EnvConfig()
+    env = VecDroneDeliveryEnv(1, cfg, seed=[0], autoreset=False)
+    policy = resolve_policy("ceda", cfg)
+    policy.reset(env)
+    pilot = Pilot(policy, 2, 0, 6)
+    pilot.prepare(env.observations, env)
+    assert pilot.ready and pilot.fresh
+    exact = pilot.ahead(env, hedge=False)
+    nxt = pilot.next_cells(env)
+    assert (exact[:, 0] == nxt).all()
+    # every move succeeds with probability 1/2: half a cell per world step along the path
+    pilot._success = lambda env: np.full(cfg.width * cfg.height, 0.5)  # type: ignore[method-assign]
+    half = pilot.ahead(env)
+    here = env.state.pos[0].astype(float)
+    full = np.concatenate([here[:, None], exact], axis=1)
+    assert np.allclose(half[:, 1], full[:, 1])  # two half steps: the pending move's cell
+    assert np.allclose(half[:, 0], 0.5 * (full[:, 0] + full[:, 1]))
+    moves = pilot.consume()
+    env.step(moves)
+    assert not pilot.ready
+    assert (env.state.pos[0] == nxt).all() or env.state.t[0] == 1  # unless a move failed
+
+
+def test_paced_world_is_the_unflown_world_at_another_pace():
+    # the pace changes when the world steps, never what a step does: the delayed world
+    # flown paced equals the same world flown at a fixed 4 Hz, decision for decision
+    paced, _ = _fly("delay", seed=2)
+    fixed, _ = _fly("delay", seed=2, pacing="fixed")
+    assert paced.record == fixed.record and paced.aborted is None
+    ap, af = paced.arrays(), fixed.arrays()
+    assert np.array_equal(ap["applied"][ap["applied"][:, 0] >= 0], af["applied"][3:])
+    stepped = np.diff(np.concatenate([[0], ap["env_step"]]))
+    assert set(stepped.tolist()) <= {0, 1} and paced.wait_ticks == (stepped == 0).sum() - 3
+    # and the vehicles track it far better than the fixed world's
+    assert paced.summary()["tracking_mean_m"] < 0.5 * fixed.summary()["tracking_mean_m"]
 
 
 def test_flight_config_names_bad_values():
@@ -425,6 +477,15 @@ def test_flight_config_names_bad_values():
         FlightConfig(tick_hz=0)
     with pytest.raises(CedaError, match="feedforward_gain = 2"):
         FlightConfig(feedforward_gain=2)
+    with pytest.raises(CedaError, match="pacing = 'warp' is unknown: choose one of paced"):
+        FlightConfig(pacing="warp")
+    with pytest.raises(CedaError, match="setpoints = 'path'"):
+        FlightConfig(pacing="paced", setpoints="cell")
+    with pytest.raises(CedaError, match=r"smoothing_steps = 0.5 must be a number in \[1, 5\]"):
+        FlightConfig(smoothing_steps=0.5)
+    with pytest.raises(CedaError, match=r"lag_stop_steps = 0\.5 must exceed"):
+        FlightConfig(lag_stop_steps=0.5)
+    assert FlightConfig().smoothing == 1.3 and FlightConfig(pacing="fixed").smoothing == 2.0
     with pytest.raises(CedaError, match="cell size = -1"):
         GridFrame(-1)
 
@@ -478,6 +539,9 @@ def test_fly_command_writes_json_and_figures(tmp_path):
         (["--origin", "north"], "--origin 'north'"),
         (["--altitude", "-5"], "altitude_m = -5"),
         (["--sweep", "--condition", "battery"], "--sweep"),
+        (["--pacing", "warp"], "pacing = 'warp' is unknown"),
+        (["--pacing", "hold", "--sync-tolerance", "0"], "--sync-tolerance 0 is the fixed world"),
+        (["--setpoints", "cell"], "setpoints = 'path'"),
         (["--set", "env.p_fail=7"], "env.p_fail = 7"),
     ],
 )

@@ -29,242 +29,318 @@ def _parse_pair(text: str, what: str) -> tuple[float, float]:
 
 def register(app: typer.Typer) -> None:
     """Add `ceda fly` to the `ceda` app."""
+    app.command("fly")(fly_cmd)
 
-    @app.command("fly")
-    def fly_cmd(
-        out: Annotated[Path, typer.Option(help="Folder for the JSON (and figures).")],
-        backend: Annotated[
-            str, typer.Option(help="kinematic (built-in model) | mavsdk (PX4 / test vehicle).")
-        ] = "kinematic",
-        condition: Annotated[
-            list[str] | None,
-            typer.Option(
-                help="nominal | battery | hazard | delay; combine with '+' or repeat "
-                "(battery+delay)."
-            ),
-        ] = None,
-        delay: Annotated[
-            int | None,
-            typer.Option(help="Action delay in steps (default 3 with 'delay'; adds 'delay')."),
-        ] = None,
-        episodes: Annotated[int, typer.Option(help="Episodes per condition.")] = 5,
-        policy: Annotated[
-            str, typer.Option(help="Registered policy name or checkpoint path.")
-        ] = DEFAULT_POLICY,
-        url: Annotated[
-            list[str] | None,
-            typer.Option(
-                help="MAVSDK connection URL per drone, repeatable "
-                "(default udpin://0.0.0.0:14540, :14541, ...)."
-            ),
-        ] = None,
-        seed: Annotated[int, typer.Option(help="Seed of episode 0 (episode i: seed+i).")] = 0,
-        sweep: Annotated[
-            bool, typer.Option(help="Fly all four conditions (nominal, battery, hazard, delay).")
-        ] = False,
-        scenario: Annotated[str, typer.Option(help="Base scenario (SPEC §7).")] = "baseline",
-        set_: Annotated[
-            list[str] | None,
-            typer.Option("--set", help="Override a config field, e.g. --set env.p_fail=0.6."),
-        ] = None,
-        altitude: Annotated[float, typer.Option(help="Flight height above ground (m).")] = 5.0,
-        altitude_step: Annotated[
-            float,
-            typer.Option(help="Drone i flies at --altitude + i x this (m): 3-D separation."),
-        ] = 0.0,
-        bound: Annotated[
-            bool,
-            typer.Option(
-                help="Also compute the lower bound on the tracking error that the calibrated "
-                "dynamics allow for the flown cells (meaningful with --sync-tolerance 0)."
-            ),
-        ] = False,
-        cell_size: Annotated[float, typer.Option(help="Metres per grid cell.")] = 2.0,
-        origin: Annotated[
-            str, typer.Option(help="NORTH,EAST metres of cell (0, 0) in the grid frame.")
-        ] = "0,0",
-        tick_hz: Annotated[float, typer.Option(help="Coordinator rate (Hz).")] = 4.0,
-        max_ticks: Annotated[
-            int | None, typer.Option(help="Stop the closed loop after this many ticks.")
-        ] = None,
-        feedforward: Annotated[
-            float, typer.Option(help="Velocity feed-forward gain in [0, 1] (cells per tick).")
-        ] = 0.5,
-        sync_tolerance: Annotated[
-            float | None,
-            typer.Option(
-                min=0.0,
-                help="Hold the world while a vehicle lags its cell by more (m; default one "
-                "cell; 0: never, the world steps at the tick rate whatever the vehicles do).",
-            ),
-        ] = None,
-        speed_factor: Annotated[
-            float,
-            typer.Option(help="mavsdk: simulated seconds per wall second (PX4_SIM_SPEED_FACTOR)."),
-        ] = 1.0,
-        frame: Annotated[
-            str,
-            typer.Option(help="mavsdk: lz | shared | home (where each vehicle's origin is)."),
-        ] = "lz",
-        grpc_port: Annotated[
-            int, typer.Option(help="mavsdk: gRPC port of drone 0's mavsdk_server (i: +i).")
-        ] = 50051,
-        telemetry_timeout: Annotated[
-            float, typer.Option(help="Failsafe: telemetry older than this (s) -> hold, land.")
-        ] = 1.0,
-        figures: Annotated[
-            Path | None, typer.Option(help="Folder for the figures (default: --out).")
-        ] = None,
-        trajectories: Annotated[
-            bool, typer.Option(help="Also write every tick's positions to trajectories.npz.")
-        ] = False,
-        quiet: Annotated[bool, typer.Option(help="No per-episode lines.")] = False,
-    ) -> None:
-        """Fly a policy closed-loop on vehicles and report delivery, η and tracking error.
 
-        The world (timers, spawning, hazards, battery, landing eligibility) stays in the
-        environment; each tick the vehicles are sent to the cells it decided. See
-        docs/flight.md.
-        """
-        from ceda.cli.common import build_env_config
-        from ceda.cli.common import fail as _fail
-        from ceda.env.core import VecDroneDeliveryEnv
-        from ceda.errors import CedaError
-        from ceda.flight import report
-        from ceda.flight.backends import BACKENDS, KinematicBackend
-        from ceda.flight.conditions import SWEEP, parse_condition
-        from ceda.flight.coordinator import FlightConfig
-        from ceda.policies.resolve import resolve_policy
+# the options of `ceda fly` (its signature below stays one line per option)
+OutOpt = Annotated[Path, typer.Option(help="Folder for the JSON (and figures).")]
+BackendOpt = Annotated[
+    str, typer.Option(help="kinematic (built-in model) | mavsdk (PX4 / test vehicle).")
+]
+ConditionOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        help="nominal | battery | hazard | delay; combine with '+' or repeat (battery+delay)."
+    ),
+]
+DelayOpt = Annotated[
+    int | None, typer.Option(help="Action delay in steps (default 3 with 'delay'; adds 'delay').")
+]
+EpisodesOpt = Annotated[int, typer.Option(help="Episodes per condition.")]
+PolicyOpt = Annotated[str, typer.Option(help="Registered policy name or checkpoint path.")]
+UrlOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        help="MAVSDK connection URL per drone, repeatable "
+        "(default udpin://0.0.0.0:14540, :14541, ...)."
+    ),
+]
+SeedOpt = Annotated[int, typer.Option(help="Seed of episode 0 (episode i: seed+i).")]
+SweepOpt = Annotated[
+    bool, typer.Option(help="Fly all four conditions (nominal, battery, hazard, delay).")
+]
+ScenarioOpt = Annotated[str, typer.Option(help="Base scenario (SPEC §7).")]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override a config field, e.g. --set env.p_fail=0.6."),
+]
+AltitudeOpt = Annotated[float, typer.Option(help="Flight height above ground (m).")]
+AltitudeStepOpt = Annotated[
+    float, typer.Option(help="Drone i flies at --altitude + i x this (m): 3-D separation.")
+]
+BoundOpt = Annotated[
+    bool,
+    typer.Option(
+        help="Also compute the lower bound on the tracking error that the calibrated dynamics "
+        "allow for the flown cells (meaningful with --pacing fixed)."
+    ),
+]
+CellSizeOpt = Annotated[float, typer.Option(help="Metres per grid cell.")]
+OriginOpt = Annotated[str, typer.Option(help="NORTH,EAST metres of cell (0, 0) in the grid frame.")]
+TickOpt = Annotated[float, typer.Option(help="Coordinator rate (Hz).")]
+MaxTicksOpt = Annotated[
+    int | None, typer.Option(help="Stop the closed loop after this many ticks.")
+]
+PacingOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="When the world steps: paced (default: at the pace the vehicles can follow along "
+        "their paths) | hold (every tick unless a vehicle lags its cell by --sync-tolerance) "
+        "| fixed (every tick, 4 Hz)."
+    ),
+]
+SetpointsOpt = Annotated[
+    str,
+    typer.Option(
+        help="path (stream position, velocity, acceleration along the cells ahead) | cell "
+        "(the cell's centre once per tick with --feedforward)."
+    ),
+]
+FeedforwardOpt = Annotated[
+    float, typer.Option(help="cell setpoints: velocity feed-forward gain in [0, 1] (cells/tick).")
+]
+SyncOpt = Annotated[
+    float | None,
+    typer.Option(
+        min=0.0,
+        help="hold pacing: the lag that holds the world (m; default one cell). 0: the fixed "
+        "4 Hz world (--pacing fixed).",
+    ),
+]
+SpeedFactorOpt = Annotated[
+    float, typer.Option(help="mavsdk: simulated seconds per wall second (PX4_SIM_SPEED_FACTOR).")
+]
+FrameOpt = Annotated[
+    str, typer.Option(help="mavsdk: lz | shared | home (where each vehicle's origin is).")
+]
+GrpcOpt = Annotated[int, typer.Option(help="mavsdk: gRPC port of drone 0's mavsdk_server (i: +i).")]
+TelemetryOpt = Annotated[
+    float, typer.Option(help="Failsafe: telemetry older than this (s) -> hold, land.")
+]
+FiguresOpt = Annotated[Path | None, typer.Option(help="Folder for the figures (default: --out).")]
+TrajectoriesOpt = Annotated[
+    bool, typer.Option(help="Also write every tick's positions to trajectories.npz.")
+]
+QuietOpt = Annotated[bool, typer.Option(help="No per-episode lines.")]
 
-        try:
-            if backend not in BACKENDS:
-                raise CedaError(
-                    f"backend {backend!r} is unknown: choose one of {', '.join(BACKENDS)}"
-                )
-            if isinstance(episodes, bool) or episodes < 1:
-                raise CedaError(f"episodes = {episodes} must be >= 1")
-            if seed < 0:
-                raise CedaError(f"seed = {seed} must be >= 0")
-            if sweep:
-                if condition:
-                    raise CedaError(
-                        f"--sweep flies {', '.join(SWEEP)}: drop --condition {condition}"
-                    )
-                conds = [parse_condition(c, delay if c == "delay" else None) for c in SWEEP]
-            else:
-                conds = [parse_condition(condition or ["nominal"], delay)]
-            if backend == "kinematic":
-                for opt, value, default in (
-                    ("--url", url, None),
-                    ("--speed-factor", speed_factor, 1.0),
-                    ("--frame", frame, "lz"),
-                ):
-                    if value not in (default, []):
-                        raise CedaError(f"{opt} {value!r} applies to --backend mavsdk only")
-            env_cfg = build_env_config(scenario, set_)
-            for c in conds:
-                c.apply(env_cfg)  # a condition must make a valid world
-            north, east = _parse_pair(origin, "--origin")
-            flight = FlightConfig(
-                tick_hz=tick_hz,
-                altitude_m=altitude,
-                altitude_step_m=altitude_step,
-                cell_size_m=cell_size,
-                origin_north_m=north,
-                origin_east_m=east,
-                feedforward_gain=feedforward,
-                max_ticks=max_ticks,
-                # the world never runs more than one cell ahead of a vehicle by default
-                sync_tolerance_m=(
-                    cell_size if sync_tolerance is None else (sync_tolerance or None)
-                ),
-                telemetry_timeout_s=telemetry_timeout,
+
+def fly_cmd(
+    out: OutOpt,
+    backend: BackendOpt = "kinematic",
+    condition: ConditionOpt = None,
+    delay: DelayOpt = None,
+    episodes: EpisodesOpt = 5,
+    policy: PolicyOpt = DEFAULT_POLICY,
+    url: UrlOpt = None,
+    seed: SeedOpt = 0,
+    sweep: SweepOpt = False,
+    scenario: ScenarioOpt = "baseline",
+    set_: SetOpt = None,
+    altitude: AltitudeOpt = 5.0,
+    altitude_step: AltitudeStepOpt = 0.0,
+    bound: BoundOpt = False,
+    cell_size: CellSizeOpt = 2.0,
+    origin: OriginOpt = "0,0",
+    tick_hz: TickOpt = 4.0,
+    max_ticks: MaxTicksOpt = None,
+    pacing: PacingOpt = None,
+    setpoints: SetpointsOpt = "path",
+    feedforward: FeedforwardOpt = 0.5,
+    sync_tolerance: SyncOpt = None,
+    speed_factor: SpeedFactorOpt = 1.0,
+    frame: FrameOpt = "lz",
+    grpc_port: GrpcOpt = 50051,
+    telemetry_timeout: TelemetryOpt = 1.0,
+    figures: FiguresOpt = None,
+    trajectories: TrajectoriesOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Fly a policy closed-loop on vehicles and report delivery, η and tracking error.
+
+    The world (timers, spawning, hazards, battery, landing eligibility) stays in the
+    environment; each tick the vehicles are led towards the cells it decided. See
+    docs/flight.md.
+    """
+    opts = dict(locals())
+    from ceda.cli.common import fail
+    from ceda.errors import CedaError
+
+    try:
+        run = _setup(opts)
+    except (CedaError, ValueError) as exc:
+        fail(exc)
+    results = _fly(run, episodes, quiet)
+    _report(run, results, opts)
+
+
+def _setup(o: dict[str, Any]) -> dict[str, Any]:
+    """Check the options and build the world, the flight config, the policy, the backend."""
+    from ceda.cli.common import build_env_config
+    from ceda.errors import CedaError
+    from ceda.flight.backends import BACKENDS, KinematicBackend
+    from ceda.flight.conditions import SWEEP, parse_condition
+    from ceda.policies.resolve import resolve_policy
+
+    if o["backend"] not in BACKENDS:
+        raise CedaError(f"backend {o['backend']!r} is unknown: choose one of {', '.join(BACKENDS)}")
+    if isinstance(o["episodes"], bool) or o["episodes"] < 1:
+        raise CedaError(f"episodes = {o['episodes']} must be >= 1")
+    if o["seed"] < 0:
+        raise CedaError(f"seed = {o['seed']} must be >= 0")
+    if o["sweep"]:
+        if o["condition"]:
+            raise CedaError(f"--sweep flies {', '.join(SWEEP)}: drop --condition {o['condition']}")
+        conds = [parse_condition(c, o["delay"] if c == "delay" else None) for c in SWEEP]
+    else:
+        conds = [parse_condition(o["condition"] or ["nominal"], o["delay"])]
+    if o["backend"] == "kinematic":
+        for opt, key, default in (
+            ("--url", "url", None),
+            ("--speed-factor", "speed_factor", 1.0),
+            ("--frame", "frame", "lz"),
+        ):
+            if o[key] not in (default, []):
+                raise CedaError(f"{opt} {o[key]!r} applies to --backend mavsdk only")
+    env_cfg = build_env_config(o["scenario"], o["set_"])
+    for c in conds:
+        c.apply(env_cfg)  # a condition must make a valid world
+    flight = _flight_config(o)
+    pol = resolve_policy(o["policy"], env_cfg)
+    if o["backend"] == "kinematic":
+        be: Any = KinematicBackend(flight.grid, env_cfg.zones)
+    else:
+        from ceda.flight.mavsdk_backend import MavsdkBackend, import_mavsdk
+
+        import_mavsdk()
+        be = MavsdkBackend(
+            flight.grid,
+            env_cfg.zones,
+            urls=o["url"] or None,
+            grpc_base_port=o["grpc_port"],
+            frame=o["frame"],
+            speed_factor=o["speed_factor"],
+        )
+    return {
+        "conds": conds,
+        "env": env_cfg,
+        "flight": flight,
+        "policy": pol,
+        "backend": be,
+        "seed": o["seed"],
+    }
+
+
+def _flight_config(o: dict[str, Any]) -> Any:
+    from ceda.errors import CedaError
+    from ceda.flight.coordinator import FlightConfig
+
+    pacing, tol = o["pacing"], o["sync_tolerance"]
+    if tol == 0:  # `--sync-tolerance 0`: the world never waits
+        if pacing not in (None, "fixed"):
+            raise CedaError(f"--sync-tolerance 0 is the fixed world: drop --pacing {pacing}")
+        pacing = "fixed"
+    north, east = _parse_pair(o["origin"], "--origin")
+    return FlightConfig(
+        tick_hz=o["tick_hz"],
+        altitude_m=o["altitude"],
+        altitude_step_m=o["altitude_step"],
+        cell_size_m=o["cell_size"],
+        origin_north_m=north,
+        origin_east_m=east,
+        pacing=pacing or "paced",
+        setpoints=o["setpoints"],
+        feedforward_gain=o["feedforward"],
+        max_ticks=o["max_ticks"],
+        # hold pacing: the world never runs more than one cell ahead of a vehicle by default
+        sync_tolerance_m=tol if tol else o["cell_size"],
+        telemetry_timeout_s=o["telemetry_timeout"],
+    )
+
+
+def _fly(run: dict[str, Any], episodes: int, quiet: bool) -> dict[str, Any]:
+    """Every condition's episodes; Ctrl-C lands the vehicles and exits 130."""
+    from ceda.errors import CedaError
+    from ceda.flight import report
+
+    env_cfg = run["env"]
+
+    def progress(cond: Any, i: int, log: Any) -> None:
+        if quiet:
+            return
+        s = log.summary()
+        tm, tx = s["tracking_mean_m"], s["tracking_max_m"]
+        track = f"{tm:.2f} / {tx:.2f} m" if tm is not None else "n/a"
+        held = s["wait_ticks"] / max(1, s["ticks"])
+        line = (
+            f"{cond.name} episode {i + 1}/{episodes} (seed {log.seed}): delivered "
+            f"{s['delivered']}/{env_cfg.num_patients}, eta {s['eta']:.3f}, "
+            f"collisions {s['collisions']}, tracking mean/max {track}, held {held:.0%}, "
+            f"{s['ticks']} ticks in {s['wall_s']:.1f} s"
+        )
+        if s["aborted"]:
+            line += f"; ABORTED: {s['aborted']}"
+        typer.echo(line)
+
+    results: dict[str, Any] = {}
+    coro = report.fly_conditions(
+        run["backend"],
+        run["policy"],
+        env_cfg,
+        run["conds"],
+        run["flight"],
+        episodes,
+        run["seed"],
+        progress,
+        results,
+    )
+    try:
+        asyncio.run(coro)
+    except KeyboardInterrupt:
+        typer.secho(_interrupted(results, env_cfg.num_drones), fg=typer.colors.RED, err=True)
+        raise typer.Exit(130) from None
+    except CedaError as exc:  # a flight that could not start (no vehicle, ...)
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(1) from None
+    return results
+
+
+def _report(run: dict[str, Any], results: dict[str, Any], o: dict[str, Any]) -> None:
+    """The table, the JSON, the figures; exit 1 if an episode was aborted."""
+    from ceda.env.core import VecDroneDeliveryEnv
+    from ceda.flight import report
+
+    env_cfg, flight, conds, be = run["env"], run["flight"], run["conds"], run["backend"]
+    out = o["out"]
+    _print_table(results, conds)
+    meta: dict[str, Any] = {
+        key: o[key] for key in ("backend", "policy", "scenario", "seed", "episodes", "sweep")
+    }
+    meta["overrides"] = list(o["set_"] or [])
+    if o["backend"] == "mavsdk":
+        meta.update(urls=be.urls, frame=o["frame"], speed_factor=o["speed_factor"])
+    if o["bound"]:
+        meta["tracking_bound"] = report.tracking_bounds(results, env_cfg, flight)
+        for name, b in meta["tracking_bound"].items():
+            typer.echo(
+                f"{name}: tracking lower bound (mean, certified) {b['mean_dual_m']:.2f} m "
+                f"(best trajectory found {b['mean_primal_m']:.2f} m)"
             )
-            pol = resolve_policy(policy, env_cfg)
-            be: Any
-            if backend == "kinematic":
-                be = KinematicBackend(flight.grid, env_cfg.zones)
-            else:
-                from ceda.flight.mavsdk_backend import MavsdkBackend, import_mavsdk
-
-                import_mavsdk()
-                be = MavsdkBackend(
-                    flight.grid,
-                    env_cfg.zones,
-                    urls=url or None,
-                    grpc_base_port=grpc_port,
-                    frame=frame,
-                    speed_factor=speed_factor,
-                )
-        except (CedaError, ValueError) as exc:
-            _fail(exc)
-
-        def progress(cond: Any, i: int, log: Any) -> None:
-            if quiet:
-                return
-            s = log.summary()
-            tm, tx = s["tracking_mean_m"], s["tracking_max_m"]
-            track = f"{tm:.2f} / {tx:.2f} m" if tm is not None else "n/a"
-            line = (
-                f"{cond.name} episode {i + 1}/{episodes} (seed {log.seed}): delivered "
-                f"{s['delivered']}/{env_cfg.num_patients}, eta {s['eta']:.3f}, "
-                f"collisions {s['collisions']}, tracking mean/max {track}, "
-                f"{s['ticks']} ticks in {s['wall_s']:.1f} s"
-            )
-            if s["aborted"]:
-                line += f"; ABORTED: {s['aborted']}"
-            typer.echo(line)
-
-        results: dict[str, Any] = {}
-        try:
-            asyncio.run(
-                report.fly_conditions(
-                    be, pol, env_cfg, conds, flight, episodes, seed, progress, results
-                )
-            )
-        except KeyboardInterrupt:
-            typer.secho(_interrupted(results, env_cfg.num_drones), fg=typer.colors.RED, err=True)
-            raise typer.Exit(130) from None
-        except CedaError as exc:  # a flight that could not start (no vehicle, ...)
-            typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-            raise typer.Exit(1) from None
-
-        _print_table(results, conds)
-        meta = {
-            "backend": backend,
-            "policy": policy,
-            "scenario": scenario,
-            "overrides": list(set_ or []),
-            "seed": seed,
-            "episodes": episodes,
-            "sweep": sweep,
-        }
-        if backend == "mavsdk":
-            meta.update(urls=be.urls, frame=frame, speed_factor=speed_factor)
-        if bound:
-            meta["tracking_bound"] = report.tracking_bounds(results, env_cfg, flight)
-            for name, b in meta["tracking_bound"].items():
-                typer.echo(
-                    f"{name}: tracking lower bound (mean, certified) {b['mean_dual_m']:.2f} m "
-                    f"(best trajectory found {b['mean_primal_m']:.2f} m)"
-                )
-        payload = report.results_payload(results, conds, meta, env_cfg, flight)
-        json_path = report.write_json(out / "flight.json", payload)
-        typer.echo(f"wrote {json_path}")
-        p = env_cfg.view_radius
-        world = VecDroneDeliveryEnv(1, env_cfg, seed=[seed], autoreset=False)
-        obstacles = world.state.obstacles[0, p : p + env_cfg.height, p : p + env_cfg.width]
-        try:
-            paths = report.write_figures(results, env_cfg, flight, figures or out, obstacles)
-            typer.echo("wrote " + ", ".join(str(q) for q in paths))
-        except ImportError as exc:
-            typer.echo(f"figures skipped (install the plots extra: {exc})")
-        if trajectories:
-            typer.echo(f"wrote {report.write_trajectories(out / 'trajectories.npz', results)}")
-        aborted = [log.aborted for logs in results.values() for log in logs if log.aborted]
-        if aborted:
-            typer.secho(f"aborted: {aborted[0]}", fg=typer.colors.RED, err=True)
-            raise typer.Exit(1)
+    payload = report.results_payload(results, conds, meta, env_cfg, flight)
+    typer.echo(f"wrote {report.write_json(out / 'flight.json', payload)}")
+    p = env_cfg.view_radius
+    world = VecDroneDeliveryEnv(1, env_cfg, seed=[o["seed"]], autoreset=False)
+    obstacles = world.state.obstacles[0, p : p + env_cfg.height, p : p + env_cfg.width]
+    try:
+        paths = report.write_figures(results, env_cfg, flight, o["figures"] or out, obstacles)
+        typer.echo("wrote " + ", ".join(str(q) for q in paths))
+    except ImportError as exc:
+        typer.echo(f"figures skipped (install the plots extra: {exc})")
+    if o["trajectories"]:
+        typer.echo(f"wrote {report.write_trajectories(out / 'trajectories.npz', results)}")
+    aborted = [log.aborted for logs in results.values() for log in logs if log.aborted]
+    if aborted:
+        typer.secho(f"aborted: {aborted[0]}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(1)
 
 
 def _interrupted(results: dict[str, Any], n: int) -> str:

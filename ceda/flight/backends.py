@@ -102,9 +102,17 @@ class FlightBackend(abc.ABC):
 
     @abc.abstractmethod
     async def set_setpoint(
-        self, i: int, north: float, east: float, height: float, vn: float = 0.0, ve: float = 0.0
+        self,
+        i: int,
+        north: float,
+        east: float,
+        height: float,
+        vn: float = 0.0,
+        ve: float = 0.0,
+        acc: tuple[float, float] | None = None,
     ) -> None:
-        """Offboard position setpoint with horizontal velocity feed-forward."""
+        """Offboard position setpoint with horizontal velocity feed-forward and, where
+        ``acc`` is given, horizontal acceleration feed-forward (north, east; m/s²)."""
 
     @abc.abstractmethod
     async def hold(self, i: int) -> None: ...
@@ -284,11 +292,20 @@ class KinematicBackend(FlightBackend):
             raise FlightError(f"drone {i}: offboard rejected ({why})")
 
     async def set_setpoint(
-        self, i: int, north: float, east: float, height: float, vn: float = 0.0, ve: float = 0.0
+        self,
+        i: int,
+        north: float,
+        east: float,
+        height: float,
+        vn: float = 0.0,
+        ve: float = 0.0,
+        acc: tuple[float, float] | None = None,
     ) -> None:
         v = self._vehicles[i]
         ln, le = self.frames[i].to_local(north, east)
-        v.set_offboard_setpoint((ln, le, v.ground_down - height), (vn, ve, 0.0))
+        v.set_offboard_setpoint(
+            (ln, le, v.ground_down - height), (vn, ve, 0.0), acc=acc or (0.0, 0.0)
+        )
         self._streaming[i] = True
 
     async def hold(self, i: int) -> None:

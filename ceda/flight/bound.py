@@ -133,3 +133,46 @@ def episode_bound(
     if count == 0:
         return Bound(0.0, 0.0, 0)
     return Bound(total_d / count, total_p / count, count)
+
+
+def _gap_peak(c0: float, c1: float, k: float) -> float:
+    """max over t >= 0 of ``c0 t + c1 (1 - exp(-k t)) / k`` (``c0 < 0 < c1``)."""
+    t = math.log(-c1 / c0) / k if c0 < 0 < c1 and -c1 / c0 > 1 else 0.0
+    return c0 * t + c1 * (1.0 - math.exp(-k * t)) / k
+
+
+def surprise_bounds(speed: float, params: MultirotorParams | None = None) -> dict[str, float]:
+    """Certified lower bounds (m) on the largest tracking error a vehicle with the
+    calibrated thrust limit and drag (and no attitude lag) must suffer when a world moving
+    its cell at ``speed`` m/s (one cell per tick: 8 m/s) does something unannounced:
+
+    * ``start``: the world sets off at ``speed`` while the vehicle is at rest;
+    * ``turn``: the world turns 90° while the vehicle flies with it at ``speed`` (its
+      component along the new direction starts from rest: at least ``start``);
+    * ``reversal``: the world turns back while the vehicle flies with it at ``speed``.
+
+    Along one axis ``x'' = u - k x'`` with ``|u| <= a``: full thrust one way gives the
+    extreme position at every instant (comparison principle), so the gap to the world
+    under full thrust is a lower bound on the gap under any control, at its peak time."""
+    p = params or MultirotorParams()
+    a, k, v = p.max_accel_xy, p.drag_per_s, float(speed)
+    if not 0 <= v < a / k:
+        raise ValueError(f"speed = {v!r} must be in [0, {a / k:.2f}) m/s (the top speed)")
+    # start: gap = v t - (a/k)(t - (1 - e^{-kt})/k)
+    start = _gap_peak(v - a / k, a / k, k)
+    # reversal: from +v, full thrust back, against a world at -v t
+    reversal = _gap_peak(v - a / k, v + a / k, k)
+    return {"start": start, "turn": start, "reversal": reversal}
+
+
+def stop_distance(speed: float, params: MultirotorParams | None = None) -> float:
+    """How far beyond a point a vehicle flying at ``speed`` m/s must go when it learns at
+    that point that it has to stop there (the paced world's surprise: the policy's new
+    path is revealed when the world's step puts the drone on the vehicle's cell): full
+    reverse thrust against the drag from that instant, with no attitude lag — a lower
+    bound for any vehicle with the calibrated thrust limit and drag."""
+    p = params or MultirotorParams()
+    a, k, v = p.max_accel_xy, p.drag_per_s, float(speed)
+    if k <= 0:
+        return v * v / (2 * a)
+    return v / k - a / (k * k) * math.log1p(k * v / a)

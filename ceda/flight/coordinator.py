@@ -55,13 +55,17 @@ from ceda.env.core import VecDroneDeliveryEnv
 from ceda.env.metrics import episode_record
 from ceda.errors import CedaError
 from ceda.flight.backends import FlightBackend, FlightError, Telemetry
-from ceda.flight.conditions import Condition, DelayQueue
+from ceda.flight.conditions import Condition
 from ceda.flight.geometry import GridFrame
-from ceda.flight.vehicle import LandedState
+from ceda.flight.pilot import Pilot
+from ceda.flight.reference import GaussianPath, PaceLimits, Pacer
+from ceda.flight.vehicle import LandedState, MultirotorParams
 from ceda.policies.base import Policy
 
 # `ceda fly --policy` default: the shipped trained policy (docs/model-card.md)
 DEFAULT_POLICY = "ceda"
+PACINGS = ("paced", "hold", "fixed")
+SETPOINTS = ("path", "cell")
 RETURN_STACK_M = 2.0  # vertical spacing of the return legs (drone i at altitude + 2 i m)
 
 
@@ -74,15 +78,47 @@ class FlightConfig:
     cell_size_m: float = 2.0
     origin_north_m: float = 0.0  # grid-frame position of cell (0, 0)
     origin_east_m: float = 0.0
-    # velocity feed-forward, as a fraction of "one cell per tick" (8 m/s at 2 m and 4 Hz);
-    # measured on the kinematic model (3 nominal episodes): 0 -> mean tracking error 3.7 m,
-    # 1 -> 3.3 m but up to 13 m when the policy dithers between two cells, 0.5 -> 2.4 m
-    feedforward_gain: float = 0.5
+    # when the world steps (docs/flight.md, "Pacing"): "paced" (default) at the pace the
+    # vehicles can follow along their paths; "hold" steps every tick unless a vehicle lags
+    # its cell by more than sync_tolerance_m (the earlier default); "fixed" every tick
+    pacing: str = "paced"
+    # "hold": the lag that holds the world
+    sync_tolerance_m: float = 2.0
+    # "paced": the world steps when that leaves the worst vehicle no further from its cell,
+    # or, once the reference is past the midpoint, no more than this much further
+    step_margin_m: float = 1.0
+    # "paced": the shared progress slows down while a vehicle is more than lag_full_steps
+    # behind it (world steps along its path), and waits from lag_stop_steps
+    lag_full_steps: float = 0.8
+    lag_stop_steps: float = 2.0
+    # what the vehicles are sent: "path" streams position, velocity and acceleration along
+    # a smooth curve through the cells flown and the cells ahead (stream_hz); "cell" sends
+    # the cell's centre once per tick with feedforward_gain x one cell per tick of velocity
+    setpoints: str = "path"
+    feedforward_gain: float = 0.5  # "cell" setpoints only
+    # the Gaussian kernel of the path curve (world steps); None: 1.3 "paced" (corners the
+    # pace takes faster), 2.0 "fixed" / "hold" (the world's 8 m/s corners need the room)
+    smoothing_steps: float | None = None
+    accel_budget: float = 0.9  # share of the vehicle's thrust acceleration the pace may plan
+    max_speed_m_s: float = 7.0  # of the reference (the calibrated vehicle tops out at 9.8)
+    # "paced": the vehicles' speed when the world takes a step after which the policy will
+    # likely decide anew (a delivery, the hazards moving): a new path they did not know
+    # cannot then throw them far off it (0: no caution)
+    caution_speed_m_s: float = 4.0
+    jerk_m_s3: float = 16.0  # how fast the reference's acceleration may build up
+    lead_s: float = 0.3  # the acceleration feed-forward leads by the attitude response
+    # PX4's velocity loop subtracts MPC_XY_VEL_D_ACC (0.2) x the measured acceleration: the
+    # inertial feed-forward is scaled by 1 + 0.2 so the vehicle gets the acceleration planned
+    accel_ff_gain: float = 1.2
+    stream_hz: float = 20.0  # "path" setpoints per second (MAVSDK's own re-send rate)
+    horizon_steps: int = 10  # cells ahead the reference and the pace look at
+    # the vehicles' dynamics the pace plans with: the calibrated PX4 SIH quad (docs/flight.md)
+    vehicle_accel_m_s2: float = MultirotorParams().max_accel_xy
+    vehicle_drag_per_s: float = MultirotorParams().drag_per_s
     # drone i flies the loop at altitude_m + i·altitude_step_m: vehicles in adjacent cells
     # then pass above each other (the separation is measured in 3-D)
     altitude_step_m: float = 0.0
     max_ticks: int | None = None  # None: until the world's episode ends
-    sync_tolerance_m: float | None = None  # hold the world until vehicles are this close
     telemetry_timeout_s: float = 1.0
     hold_before_land_s: float = 2.0
     arm_timeout_s: float = 30.0
@@ -105,6 +141,12 @@ class FlightConfig:
             "tick_hz",
             "altitude_m",
             "cell_size_m",
+            "sync_tolerance_m",
+            "accel_budget",
+            "max_speed_m_s",
+            "stream_hz",
+            "jerk_m_s3",
+            "vehicle_accel_m_s2",
             "telemetry_timeout_s",
             "arm_timeout_s",
             "takeoff_timeout_s",
@@ -114,26 +156,58 @@ class FlightConfig:
             "poll_s",
         ):
             positive(name)
-        g = self.feedforward_gain
-        if isinstance(g, bool) or not isinstance(g, (int, float)) or not 0 <= g <= 1:
-            raise CedaError(f"feedforward_gain = {g!r} must be a number in [0, 1]")
-        step = self.altitude_step_m
-        if isinstance(step, bool) or not isinstance(step, (int, float)) or not 0 <= step <= 20:
-            raise CedaError(f"altitude_step_m = {step!r} must be a number in [0, 20] (m)")
+        for name, allowed in (("pacing", PACINGS), ("setpoints", SETPOINTS)):
+            if getattr(self, name) not in allowed:
+                raise CedaError(
+                    f"{name} = {getattr(self, name)!r} is unknown: choose one of "
+                    + ", ".join(allowed)
+                )
+        if self.pacing == "paced" and self.setpoints != "path":
+            raise CedaError("pacing = 'paced' leads the vehicles along paths: setpoints = 'path'")
+        for name, lo, hi in (
+            ("feedforward_gain", 0.0, 1.0),
+            ("altitude_step_m", 0.0, 20.0),
+            ("lead_s", 0.0, 2.0),
+            ("accel_ff_gain", 0.0, 3.0),
+            ("step_margin_m", 0.0, 10.0),
+            ("lag_full_steps", 0.0, 5.0),
+            ("caution_speed_m_s", 0.0, 20.0),
+            ("vehicle_drag_per_s", 0.0, 10.0),
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+                raise CedaError(f"{name} = {v!r} must be a number in [{lo:g}, {hi:g}]")
+        if not self.lag_full_steps < self.lag_stop_steps:
+            raise CedaError(
+                f"lag_stop_steps = {self.lag_stop_steps!r} must exceed lag_full_steps = "
+                f"{self.lag_full_steps!r}"
+            )
+        if self.accel_budget > 1:
+            raise CedaError(f"accel_budget = {self.accel_budget!r} must be in (0, 1]")
+        sm = self.smoothing_steps
+        if sm is not None and (
+            isinstance(sm, bool) or not isinstance(sm, (int, float)) or not 1 <= sm <= 5
+        ):
+            raise CedaError(f"smoothing_steps = {sm!r} must be a number in [1, 5] (world steps)")
         if self.hold_before_land_s < 0:
             raise CedaError(f"hold_before_land_s = {self.hold_before_land_s!r} must be >= 0")
-        if self.max_ticks is not None and (
-            isinstance(self.max_ticks, bool)
-            or not isinstance(self.max_ticks, int)
-            or self.max_ticks < 1
-        ):
-            raise CedaError(f"max_ticks = {self.max_ticks!r} must be an integer >= 1")
-        if self.sync_tolerance_m is not None and not self.sync_tolerance_m > 0:
-            raise CedaError(f"sync_tolerance_m = {self.sync_tolerance_m!r} must be > 0")
+        for name, least, optional in (("max_ticks", 1, True), ("horizon_steps", 2, False)):
+            v = getattr(self, name)
+            if v is None and optional:
+                continue
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                raise CedaError(f"{name} = {v!r} must be an integer >= {least}")
 
     @property
     def grid(self) -> GridFrame:
         return GridFrame(self.cell_size_m, self.origin_north_m, self.origin_east_m)
+
+    @property
+    def smoothing(self) -> float:
+        """The path curve's kernel (world steps), ``smoothing_steps`` or its default."""
+        if self.smoothing_steps is not None:
+            return float(self.smoothing_steps)
+        return 1.3 if self.pacing == "paced" else 2.0
 
     @property
     def tick_s(self) -> float:
@@ -167,12 +241,19 @@ class EpisodeLog:
     chosen: list[np.ndarray] = field(default_factory=list)
     applied: list[np.ndarray] = field(default_factory=list)
     env_step: list[int] = field(default_factory=list)  # world step after the tick
+    # "path" setpoints: where each vehicle is led at the tick's end ([N, 2] n, e), and the
+    # progress there relative to the world's step (s - K, in world steps)
+    reference: list[np.ndarray] = field(default_factory=list)
+    progress: list[float] = field(default_factory=list)
     events: list[dict[str, Any]] = field(default_factory=list)
     record: dict[str, Any] | None = None  # SPEC §5 metrics of the world's episode
     aborted: str | None = None
     failsafes: list[dict[str, Any]] = field(default_factory=list)
     overruns: int = 0  # ticks whose work ran past the tick's end
-    wait_ticks: int = 0  # ticks the world was held for the vehicles (sync_tolerance_m)
+    wait_ticks: int = 0  # ticks the world was held for the vehicles (pacing)
+    # why ("pace": the vehicles are being led there but are not past half way yet; "lag":
+    # their reference is, but a vehicle lags it; "hold" pacing: always "lag")
+    held_why: dict[str, int] = field(default_factory=dict)
     min_separation_m: float = math.inf  # closest 3-D approach of two flying vehicles
     # physically on the ground and disarmed at the end (from telemetry; None: no word from
     # it), as opposed to the world's landing (the SPEC §5 record's ``landed_all``)
@@ -224,6 +305,7 @@ class EpisodeLog:
             "ticks": self.ticks,
             "overruns": self.overruns,
             "wait_ticks": self.wait_ticks,
+            "held_why": dict(self.held_why),
             "aborted": self.aborted,
             "failsafes": list(self.failsafes),
             "seed": self.seed,
@@ -241,7 +323,34 @@ class EpisodeLog:
             "chosen": np.stack(self.chosen) if self.chosen else np.zeros((0, n), np.int64),
             "applied": np.stack(self.applied) if self.applied else np.zeros((0, n), np.int64),
             "env_step": np.asarray(self.env_step, dtype=np.int64),
+            "reference": np.stack(self.reference) if self.reference else np.zeros((0, n, 2)),
+            "progress": np.asarray(self.progress, dtype=np.float64),
         }
+
+
+@dataclass
+class _Loop:
+    """The closed loop's state between ticks."""
+
+    env: VecDroneDeliveryEnv
+    pacer: Pacer | None
+    obs: np.ndarray = field(init=False)
+    cells: np.ndarray = field(init=False)  # [N, 2] the world's cells now
+    prev_cells: np.ndarray = field(init=False)  # before the last world step
+    intended: np.ndarray = field(init=False)  # [N, 2] their centres (north, east)
+    tracked: np.ndarray = field(init=False)  # [N] airborne in the world
+    done: bool = False
+    ready: bool = False  # the world's pending moves exist at this tick
+    why: str = "lag"  # why the world is held at this tick
+    pace_cap: float | None = None  # the shared pace's cap this tick (a vehicle lags)
+    caution: list[int] = field(default_factory=list)  # world steps the policy may re-decide
+
+    def __post_init__(self) -> None:
+        s = self.env.state
+        self.obs = self.env.observations
+        self.cells = s.pos[0].copy()
+        self.prev_cells = self.cells
+        self.tracked = ~s.landed[0].copy()
 
 
 class Coordinator:
@@ -452,27 +561,19 @@ class Coordinator:
         await self._wait(there, self.cfg.reposition_timeout_s, "reposition to the start cells")
 
     async def _closed_loop(self, env: VecDroneDeliveryEnv) -> None:
+        """Tick by tick: where the vehicles are, whether the world steps (``pacing``), and
+        the setpoints until the tick's end (``setpoints``)."""
         log = self._log
         assert log is not None
-        # a two-level policy (CEDA on target choices) delays its decision, and its path
-        # follower turns the decision into a move when it is applied, from where the drone
-        # is then (an onboard follower); any other policy's moves are delayed as they are
-        two_level = hasattr(self.policy, "decide") and hasattr(self.policy, "execute")
-        decide = self.policy.decide if two_level else self.policy.act
-        execute = self.policy.execute if two_level else (lambda a, env: a)
-        cfg, grid, b = self.cfg, self.grid, self.backend
-        dt = cfg.tick_s
-        queue = DelayQueue(self.condition.delay)
-        cells = env.state.pos[0].copy()
-        intended = grid.cell_to_ne(cells)
-        tracked = ~env.state.landed[0].copy()
-        obs = env.observations
-        done = False
+        cfg, b = self.cfg, self.backend
+        pilot = Pilot(self.policy, self.n, self.condition.delay, cfg.horizon_steps)
+        loop = _Loop(env, self._make_pacer(env))
+        loop.intended = self.grid.cell_to_ne(loop.cells)
         cap = cfg.max_ticks
         if cap is None:  # generous: the horizon, the delay fill and waits for the vehicles
-            waits = 3 if cfg.sync_tolerance_m is not None else 1
+            waits = 1 if cfg.pacing == "fixed" else 3
             cap = (1 + waits) * self.env_config.horizon + self.condition.delay + 100
-        self._event("loop", delay=self.condition.delay)
+        self._event("loop", delay=self.condition.delay, pacing=cfg.pacing)
         b.set_wind_cells(self._wind_cells(env))
         t0 = b.now()
         tick = 0
@@ -482,68 +583,204 @@ class Coordinator:
             for i in self._flying():
                 if tels[i].mode != "OFFBOARD":  # the autopilot took over (its own failsafe)
                     raise FlightError(f"drone {i} left offboard mode (now {tels[i].mode})")
-            actual = np.array([[t.north, t.east, t.height] for t in tels])
             if tick > 0:
-                err = np.hypot(actual[:, 0] - intended[:, 0], actual[:, 1] - intended[:, 1])
-                log.error.append(np.where(tracked, err, np.nan))
-                log.actual.append(actual)
-                self._separation(actual, tracked)
-                if self.on_tick is not None:
-                    self.on_tick(tick, log)
+                self._record_tick_end(tels, loop)
             self._disarm_landed(tels)
-            if done or tick >= cap:
+            if loop.done or tick >= cap:
                 break
-            # ---- decide
-            hold_world = False
-            if cfg.sync_tolerance_m is not None and tick > 0:
-                lag = np.where(tracked, log.error[-1], 0.0)
-                hold_world = bool((lag > cfg.sync_tolerance_m).any())
-            chosen = np.full(self.n, -1, np.int64)
-            applied_row = np.full(self.n, -1, np.int64)
-            if hold_world:
+            # ---- the world: its next moves, then whether it takes them now
+            if not pilot.ready:
+                pilot.prepare(loop.obs, env)
+                self._lead(loop, pilot, env)
+            loop.ready, loop.why = pilot.ready, "lag"
+            go = pilot.ready and self._may_step(loop, pilot, tels)
+            chosen = pilot.chosen.copy() if pilot.fresh else np.full(self.n, -1, np.int64)
+            pilot.fresh = False
+            applied = np.full(self.n, -1, np.int64)
+            if go:
+                applied = pilot.due[0].copy() if pilot.due is not None else applied
+                await self._step_world(loop, pilot)
+            elif pilot.ready:
                 log.wait_ticks += 1
-            else:
-                action = np.asarray(decide(obs, env), dtype=np.int64).reshape(1, self.n)
-                chosen = action[0].copy()
-                due = queue.push(action)
-                if due is not None:
-                    landed_before = env.state.landed[0].copy()
-                    res = env.step(execute(due, env))
-                    obs = res.obs
-                    applied_row = due[0].copy()
-                    if res.info["episode_done"][0]:
-                        done = True
-                        log.record = res.info["metrics"][0]
-                    for i in np.flatnonzero(env.state.landed[0] & ~landed_before):
-                        await self._land(int(i), reason="world landed it")
-                    tracked = ~env.state.landed[0]
-                    if env.state.t[0] % self.env_config.hazard_refresh == 0:
-                        b.set_wind_cells(self._wind_cells(env))
-            # ---- command
-            new_cells = env.state.pos[0].copy()
-            target = grid.cell_to_ne(new_cells)
-            vel = grid.step_velocity(cells, new_cells, dt) * cfg.feedforward_gain
-            for i in self._flying():
-                await b.set_setpoint(
-                    i,
-                    float(target[i, 0]),
-                    float(target[i, 1]),
-                    cfg.altitude(i),
-                    float(vel[i, 0]),
-                    float(vel[i, 1]),
-                )
-            cells, intended = new_cells, target
-            log.intended.append(target)
-            log.cells.append(new_cells)
+                log.held_why[loop.why] = log.held_why.get(loop.why, 0) + 1
+            # ---- the vehicles, until the tick's end
+            loop.pace_cap = self._pace_cap(loop, tels)
+            deadline = t0 + (tick + 1) * cfg.tick_s
+            await self._command(loop, stepped=go, tick_start=t0 + tick * cfg.tick_s)
+            log.intended.append(loop.intended)
+            log.cells.append(loop.cells.copy())
             log.chosen.append(chosen)
-            log.applied.append(applied_row)
+            log.applied.append(applied)
             log.env_step.append(int(env.state.t[0]))
+            if loop.pacer is not None:
+                log.reference.append(loop.pacer.positions(loop.pacer.s))
+                log.progress.append(loop.pacer.s - loop.pacer.k)
             tick += 1
-            deadline = t0 + tick * dt
             if b.now() > deadline:
                 log.overruns += 1
             await b.sleep_until(deadline)
-        self._event("loop_end", ticks=tick, env_steps=int(env.state.t[0]), done=done)
+        self._event("loop_end", ticks=tick, env_steps=int(env.state.t[0]), done=loop.done)
+
+    def _make_pacer(self, env: VecDroneDeliveryEnv) -> Pacer | None:
+        cfg = self.cfg
+        if cfg.setpoints != "path":
+            return None
+        limits = PaceLimits(
+            accel=cfg.accel_budget * cfg.vehicle_accel_m_s2,
+            drag=cfg.vehicle_drag_per_s,
+            max_pace=cfg.tick_hz,
+            max_speed=cfg.max_speed_m_s,
+            jerk=cfg.jerk_m_s3,
+            caution_speed=cfg.caution_speed_m_s,
+        )
+        path = GaussianPath(cfg.smoothing)
+        pacer = Pacer(path, limits, lead_s=cfg.lead_s, accel_gain=cfg.accel_ff_gain)
+        pacer.reset(self.grid.cell_to_ne(env.state.pos[0]))
+        return pacer
+
+    def _lead(self, loop: _Loop, pilot: Pilot, env: VecDroneDeliveryEnv) -> None:
+        """The cells ahead of every drone, for the reference along its path."""
+        if loop.pacer is None:
+            return
+        loop.pacer.set_ahead(self.grid.cell_to_ne(pilot.ahead(env)))
+        if self.cfg.caution_speed_m_s > 0:
+            steps = pilot.decision_steps(env, pilot.ahead(env, hedge=False))
+            loop.caution = [loop.pacer.k + j for j in steps]
+
+    def _record_tick_end(self, tels: list[Telemetry], loop: _Loop) -> None:
+        """The tracking error and the separation of the tick that has just ended."""
+        log = self._log
+        assert log is not None
+        actual = np.array([[t.north, t.east, t.height] for t in tels])
+        err = np.hypot(actual[:, 0] - loop.intended[:, 0], actual[:, 1] - loop.intended[:, 1])
+        log.error.append(np.where(loop.tracked, err, np.nan))
+        log.actual.append(actual)
+        self._separation(actual, loop.tracked)
+        if self.on_tick is not None:
+            self.on_tick(log.ticks, log)
+
+    def _may_step(self, loop: _Loop, pilot: Pilot, tels: list[Telemetry]) -> bool:
+        """Does the world take its pending step at this tick (``pacing``)?"""
+        cfg, log = self.cfg, self._log
+        assert log is not None
+        if cfg.pacing == "fixed":
+            return True
+        if cfg.pacing == "hold":
+            if not log.error:
+                return True
+            lag = np.where(loop.tracked, log.error[-1], 0.0)
+            return not bool((lag > cfg.sync_tolerance_m).any())
+        # "paced": the step that leaves the worst vehicle nearer the world's cell, judged
+        # where the vehicles will be at the tick's end (the error is measured there)
+        dt = cfg.tick_s
+        here = loop.intended
+        there = self.grid.cell_to_ne(pilot.next_cells(loop.env))
+        e_step = e_hold = 0.0
+        for i in np.flatnonzero(loop.tracked):
+            t = tels[i]
+            n, e = t.north + t.vn * dt, t.east + t.ve * dt
+            e_step = max(e_step, math.hypot(n - there[i, 0], e - there[i, 1]))
+            e_hold = max(e_hold, math.hypot(n - here[i, 0], e - here[i, 1]))
+        if e_step <= e_hold:
+            return True
+        # the reference is past the midpoint: step unless that leaves a vehicle much
+        # further behind (no two vehicles can then hold the world for each other)
+        pacer = loop.pacer
+        assert pacer is not None
+        s_end = pacer.plan(loop.tracked, caution=loop.caution).at(dt)[0]
+        if s_end < pacer.k + 0.5:
+            loop.why = "pace"  # neither the vehicles nor their reference are there yet
+            return False
+        if e_step > e_hold + cfg.step_margin_m:
+            loop.why = "lag"  # the reference is, but a vehicle lags it
+            return False
+        return True
+
+    def _pace_cap(self, loop: _Loop, tels: list[Telemetry]) -> float | None:
+        """The shared progress waits for the vehicle furthest behind it: full pace while
+        every vehicle is within ``lag_full`` world steps of it, none from ``lag_stop``."""
+        cfg, pacer = self.cfg, loop.pacer
+        if pacer is None or cfg.pacing != "paced":
+            return None
+        pos = np.array([[t.north, t.east] for t in tels])
+        lag = float(pacer.lags(pos, loop.tracked).max(initial=0.0))
+        lo, hi = cfg.lag_full_steps, cfg.lag_stop_steps
+        if lag <= lo:
+            return None
+        return cfg.tick_hz * max(0.0, (hi - lag) / (hi - lo))
+
+    async def _step_world(self, loop: _Loop, pilot: Pilot) -> None:
+        """The world takes the pilot's pending moves; the next ones are decided at once."""
+        env, log = loop.env, self._log
+        assert log is not None
+        landed_before = env.state.landed[0].copy()
+        res = env.step(pilot.consume())
+        loop.obs = res.obs
+        if res.info["episode_done"][0]:
+            loop.done = True
+            log.record = res.info["metrics"][0]
+        for i in np.flatnonzero(env.state.landed[0] & ~landed_before):
+            await self._land(int(i), reason="world landed it")
+        loop.tracked = ~env.state.landed[0]
+        loop.prev_cells, loop.cells = loop.cells, env.state.pos[0].copy()
+        loop.intended = self.grid.cell_to_ne(loop.cells)
+        if env.state.t[0] % self.env_config.hazard_refresh == 0:
+            self.backend.set_wind_cells(self._wind_cells(env))
+        if loop.pacer is not None:
+            loop.pacer.commit(loop.intended, loop.pacer.ahead[:, 1:])
+        if not loop.done:
+            pilot.prepare(loop.obs, env)  # the next step's moves, known ahead
+            self._lead(loop, pilot, env)
+
+    async def _command(self, loop: _Loop, stepped: bool, tick_start: float) -> None:
+        """Setpoints for every flying vehicle until the tick's end."""
+        cfg, b, dt = self.cfg, self.backend, self.cfg.tick_s
+        flying = self._flying()
+        pacer = loop.pacer
+        if pacer is None:  # the cell's centre, with velocity feed-forward, once per tick
+            vel = self.grid.step_velocity(loop.prev_cells, loop.cells, dt) * cfg.feedforward_gain
+            loop.prev_cells = loop.cells
+            for i in flying:
+                n, e = loop.intended[i]
+                await b.set_setpoint(i, float(n), float(e), cfg.altitude(i), *vel[i].tolist())
+            return
+        if cfg.pacing == "paced":
+            # the reference leads at most to the world's next cell (half way while the
+            # world cannot step yet: the delay queue fills)
+            # the world follows its vehicles; where it is behind the reference (a vehicle
+            # lags), the reference leads at most to the next cell, and only half way while
+            # the world cannot step (the delay queue fills)
+            can_step = (loop.ready or stepped) and not loop.done
+            stop = None if pacer.s <= pacer.k + 0.5 else pacer.k + 1.0
+            pacer.plan(
+                loop.tracked,
+                stop_at=stop if can_step else pacer.k + 0.5,
+                max_pace=loop.pace_cap,
+                caution=loop.caution,
+            )
+        else:  # the reference moves one cell in a tick the world steps, else stands still
+            pacer.ramp(float(pacer.k), dt)
+        steps = max(1, round(cfg.stream_hz * dt))
+        for k in range(steps):
+            pos, vel, acc = pacer.setpoints(k * dt / steps)
+            # all vehicles at once: over MAVSDK each call waits for its gRPC answer
+            await asyncio.gather(
+                *(
+                    b.set_setpoint(
+                        i,
+                        float(pos[i, 0]),
+                        float(pos[i, 1]),
+                        cfg.altitude(i),
+                        float(vel[i, 0]),
+                        float(vel[i, 1]),
+                        (float(acc[i, 0]), float(acc[i, 1])),
+                    )
+                    for i in flying
+                )
+            )
+            if k + 1 < steps:
+                await b.sleep_until(tick_start + (k + 1) * dt / steps)
+        pacer.advance(dt)
 
     def _wind_cells(self, env: VecDroneDeliveryEnv) -> np.ndarray:
         p = self.env_config.view_radius

@@ -401,14 +401,25 @@ class MavsdkBackend(FlightBackend):
             raise FlightError(f"drone {i}: offboard rejected ({exc})") from exc
 
     async def set_setpoint(
-        self, i: int, north: float, east: float, height: float, vn: float = 0.0, ve: float = 0.0
+        self,
+        i: int,
+        north: float,
+        east: float,
+        height: float,
+        vn: float = 0.0,
+        ve: float = 0.0,
+        acc: tuple[float, float] | None = None,
     ) -> None:
         off = self._mavsdk.offboard
         pos = self._ned(i, north, east, height)
         vel = off.VelocityNedYaw(float(vn), float(ve), 0.0, 0.0)
-        await self._call(
-            i, "offboard setpoint", self._systems[i].offboard.set_position_velocity_ned(pos, vel)
-        )
+        system = self._systems[i].offboard
+        if acc is None:
+            sent = system.set_position_velocity_ned(pos, vel)
+        else:  # MAVSDK 3.x: SET_POSITION_TARGET_LOCAL_NED with all three (PX4 uses them as FF)
+            a = off.AccelerationNed(float(acc[0]), float(acc[1]), 0.0)
+            sent = system.set_position_velocity_acceleration_ned(pos, vel, a)
+        await self._call(i, "offboard setpoint", sent)
 
     async def hold(self, i: int) -> None:
         await self._call(i, "hold", self._systems[i].action.hold())

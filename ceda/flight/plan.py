@@ -46,9 +46,13 @@ class PathPredictor:
             self._stamp = stamp
         return self._field
 
-    def targets(self, env: VecDroneDeliveryEnv, decision: Any) -> np.ndarray | None:
+    def targets(
+        self, env: VecDroneDeliveryEnv, decision: Any, moves: np.ndarray | None = None
+    ) -> np.ndarray | None:
         """Flat target cell per drone (-1: no path to predict), or None for a policy whose
-        decisions are not target choices."""
+        decisions are not target choices. A drone that waits gets its own zone as the
+        target (it flies there, then steps off and back: :meth:`predict`), and so does one
+        the executor's battery failsafe sends home (:meth:`returning`)."""
         s, cfg = env.state, env.cfg
         m = cfg.num_patients
         d = np.asarray(decision, dtype=np.int64).reshape(-1)
@@ -56,44 +60,139 @@ class PathPredictor:
             return None
         w = cfg.width
         zones = env.zones[:, 1] * w + env.zones[:, 0]
+        home = self.returning(env, d, moves)
         out = np.full(env.num_drones, -1, np.int64)
         for i, k in enumerate(d):
             if s.landed[0, i]:
                 continue
-            if k < m and s.status[0, k] == PatientStatus.ACTIVE:
+            if k < m and s.status[0, k] == PatientStatus.ACTIVE and not home[i]:
                 cell = s.roster.cell[0, k]
                 out[i] = int(cell[1]) * w + int(cell[0])
-            elif k == m + 1 or self._must_go_home(env, i):
+            else:  # home to land, the battery failsafe's return, or waiting by the zone
                 out[i] = zones[i]
-            # waiting near the zone: it steps off and back; nothing to lead along
         return out
 
-    @staticmethod
-    def _must_go_home(env: VecDroneDeliveryEnv, i: int) -> bool:
-        """A low battery sends the drone home whatever it chose (the executor's failsafe)."""
-        return bool(env.state.battery[0, i] < env.cfg.low_battery)
+    def returning(
+        self, env: VecDroneDeliveryEnv, decision: np.ndarray, moves: np.ndarray | None
+    ) -> np.ndarray:
+        """Drones flying home whatever they chose (the executor's battery failsafe, which
+        only the executor knows): with the executor's pending ``moves`` (``[1, N]``), those
+        whose move is a best first step home but not one towards the chosen patient;
+        without them, those below ``low_battery``."""
+        s, cfg = env.state, env.cfg
+        n, m, w = env.num_drones, cfg.num_patients, cfg.width
+        if moves is None:
+            return s.battery[0] < cfg.low_battery
+        out = np.zeros(n, dtype=bool)
+        here = s.pos[0, :, 1] * w + s.pos[0, :, 0]
+        zones = env.zones[:, 1] * w + env.zones[:, 0]
+        for i in range(n):
+            k, a = int(decision[i]), int(moves.reshape(-1)[i])
+            if s.landed[0, i] or k >= m or a > 3 or s.status[0, k] != PatientStatus.ACTIVE:
+                continue
+            cell = s.roster.cell[0, k]
+            patient = int(cell[1]) * w + int(cell[0])
+            out[i] = a in self._best_moves(env, int(here[i]), int(zones[i])) and a not in (
+                self._best_moves(env, int(here[i]), patient)
+            )
+        return out
 
-    def predict(self, env: VecDroneDeliveryEnv, decision: Any, two_level: bool) -> np.ndarray:
-        """``int64[N, horizon + 1, 2]`` cells ``(x, y)``: where each drone is now, then the
-        cells ahead (repeating the last one where the path ends or is unknown)."""
+    def _best_moves(self, env: VecDroneDeliveryEnv, cell: int, target: int) -> set[int]:
+        """The moves out of ``cell`` on a cheapest way to ``target``."""
+        graph, field = env.graphs[0], self._costs(env)
+        nbr = graph.neighbors[cell]
+        f = field.fields(np.array([target]))[0]
+        cost = np.array(
+            [field.enter[c] + f[c] if c < graph.size else np.inf for c in nbr], dtype=float
+        )
+        if not np.isfinite(cost).any():
+            return set()
+        return {int(j) for j in np.flatnonzero(cost <= cost.min() + 1e-9)}
+
+    def _waiting(
+        self, env: VecDroneDeliveryEnv, decision: Any, moves: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Drones the executor flies as "wait": the choice itself, a patient that is not
+        active, or "land" while patients are still to come (not when the battery forces
+        the drone home)."""
+        s, m = env.state, env.cfg.num_patients
+        d = np.asarray(decision, dtype=np.int64).reshape(-1)
+        slot = np.minimum(d, m - 1)
+        inactive = (d < m) & (s.status[0, slot] != PatientStatus.ACTIVE)
+        pending = bool((s.status[0] == PatientStatus.PENDING).any())
+        wait = (d == m) | inactive | ((d == m + 1) & pending)
+        return wait & ~self.returning(env, d, moves)
+
+    def predict(
+        self,
+        env: VecDroneDeliveryEnv,
+        decision: Any,
+        two_level: bool,
+        start: np.ndarray | None = None,
+        moves: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """``int64[N, horizon + 1, 2]`` cells ``(x, y)``: where each drone is now (or
+        ``start``, e.g. the cells the world's pending move takes the drones to), then the
+        cells ahead (repeating the last one where the path ends or is unknown). A drone
+        that waits on its zone alternates between the zone and the cell it steps off to,
+        as the executor flies it."""
         s, cfg = env.state, env.cfg
         n, w = env.num_drones, cfg.width
         here = s.pos[0, :, 1] * w + s.pos[0, :, 0]
+        if start is not None:
+            here = start[:, 1] * w + start[:, 0]
         cells = np.repeat(here[:, None], self.horizon + 1, axis=1)
-        target = self.targets(env, decision) if two_level else None
+        target = self.targets(env, decision, moves) if two_level else None
         if target is not None and (target >= 0).any():
-            field = self._costs(env)
-            nbr = env.graphs[0].neighbors
+            waiting = self._waiting(env, decision, moves) & (target >= 0)
+            airborne = ~s.landed[0]
             cur = here.copy()
-            active = target >= 0
             for k in range(1, self.horizon + 1):
-                moves = field.first_moves(cur[active], target[active])
-                nxt = cur.copy()
-                idx = np.flatnonzero(active)
-                ok = moves >= 0
-                nxt[idx[ok]] = nbr[cur[idx[ok]], moves[ok]]
-                nxt = np.where(nxt < env.graphs[0].size, nxt, cur)
-                cells[:, k] = nxt
-                cur = nxt
+                cur = self._step(env, cur, target, waiting, airborne)
+                cells[:, k] = cur
         out = np.stack([cells % w, cells // w], axis=-1)
         return out.reshape(n, self.horizon + 1, 2)
+
+    def _step(
+        self,
+        env: VecDroneDeliveryEnv,
+        cur: np.ndarray,
+        target: np.ndarray,
+        waiting: np.ndarray,
+        airborne: np.ndarray,
+    ) -> np.ndarray:
+        """One world step of every drone as the executor flies it: the cheapest move
+        towards the target (waiting: the breadth-first way to the zone, then off it onto
+        the first free neighbour and back), then the separation rule: no drone moves into
+        another airborne drone's cell, nor into a cell an earlier drone moves into; it
+        takes its cheapest other move, or stays."""
+        graph = env.graphs[0]
+        nbr, size = graph.neighbors, graph.size
+        field = self._costs(env)
+        go = (target >= 0) & ~waiting & (cur != target)
+        costs = np.full((len(cur), 4), np.inf)
+        if go.any():
+            f = field.fields(target[go])
+            cells = nbr[cur[go]]
+            rows = np.arange(len(cells))[:, None]
+            enter = np.where(cells < size, field.enter[np.minimum(cells, size - 1)], np.inf)
+            costs[go] = enter + f[rows, cells]
+        nxt = cur.copy()
+        for i in range(len(cur)):
+            others = [j for j in range(len(cur)) if j != i and airborne[j]]
+            banned = {int(cur[j]) for j in others} | {int(nxt[j]) for j in others if j < i}
+            options = nbr[cur[i]]
+            if waiting[i] and cur[i] == target[i]:  # step off the zone onto a free cell
+                free = [int(c) for c in options if c < size and int(c) not in banned]
+                nxt[i] = free[0] if free else cur[i]
+            elif waiting[i]:  # back to the zone, breadth first (the executor's hover rule)
+                move = graph.first_moves(cur[i : i + 1], target[i : i + 1])[0]
+                cand = int(options[move]) if move >= 0 else int(cur[i])
+                nxt[i] = cand if cand < size and cand not in banned else cur[i]
+            elif go[i]:
+                for m in np.argsort(costs[i], kind="stable"):
+                    c = int(options[m])
+                    if np.isfinite(costs[i, m]) and c not in banned:
+                        nxt[i] = c
+                        break
+        return nxt

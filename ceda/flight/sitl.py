@@ -23,8 +23,8 @@ What it implements (PX4 v1.16 behaviour, simplified):
   NAV_RETURN_TO_LAUNCH, DO_SET_MODE (offboard only while setpoints stream, as PX4),
   SET_MESSAGE_INTERVAL, REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES,
   GET_HOME_POSITION; anything else is acked ``UNSUPPORTED`` so MAVSDK never waits;
-* SET_MODE, SET_POSITION_TARGET_LOCAL_NED (position and velocity feed-forward, by
-  ``type_mask``), the parameter protocol (read, list, set; PX4's float parameters),
+* SET_MODE, SET_POSITION_TARGET_LOCAL_NED (position, velocity and acceleration feed-forward,
+  by ``type_mask``), the parameter protocol (read, list, set; PX4's float parameters),
   TIMESYNC and PING.
 * PX4 1.16/1.17's mode memory: after a landing and disarm it returns to the last
   user-selected mode that allows arming (OFFBOARD after an offboard flight), so a second
@@ -94,6 +94,7 @@ _PREARM = 0x10000000
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits
 _IGNORE_POS = 0b111
 _IGNORE_VEL = 0b111000
+_IGNORE_ACC = 0b111000000
 
 # message ids of the streams
 MSG_IDS = {
@@ -215,6 +216,7 @@ class TestVehicle:
         self.params["MIS_TAKEOFF_ALT"][0] = self.cfg.params.takeoff_alt
         self.commands: list[CommandRecord] = []
         self.setpoints_received = 0
+        self.accel_setpoints = 0  # of them, with acceleration feed-forward
         self.setpoint_times: list[float] = []  # simulated times of received setpoints
         self.modes: list[str] = []  # mode changes, in order
         self.gcs_seen = False
@@ -348,111 +350,129 @@ class TestVehicle:
             self._send(name)
 
     def _send(self, name: str) -> None:
-        mav, v, c = self._mav, self.vehicle, self.cfg
-        ms = int(v.t * 1000) & 0xFFFFFFFF
-        if name == "HEARTBEAT":
-            main, sub = _MODE_TO_PX4[v.mode]
-            flags = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED
-            if main in (4, 6):
-                flags |= MAV_MODE_FLAG_GUIDED_ENABLED
-            if main == 4:
-                flags |= MAV_MODE_FLAG_AUTO_ENABLED
-            if v.armed:
-                flags |= MAV_MODE_FLAG_SAFETY_ARMED
-            mav.heartbeat_send(
-                MAV_TYPE_QUADROTOR,
-                MAV_AUTOPILOT_PX4,
-                flags,
-                px4_custom_mode(main, sub),
-                MAV_STATE_ACTIVE if v.armed else MAV_STATE_STANDBY,
-            )
-        elif name == "LOCAL_POSITION_NED":
-            noise = self._rng.standard_normal(3) * c.pos_noise_m
-            mav.local_position_ned_send(
-                ms, v.n + noise[0], v.e + noise[1], v.d + 0.5 * noise[2], v.vn, v.ve, v.vd
-            )
-        elif name == "GLOBAL_POSITION_INT":
-            lat, lon = latlon_at(c.home_lat, c.home_lon, v.n, v.e)
-            mav.global_position_int_send(
-                ms,
-                int(lat * 1e7),
-                int(lon * 1e7),
-                int((c.home_alt + v.height) * 1000),
-                int(v.height * 1000),
-                int(v.vn * 100),
-                int(v.ve * 100),
-                int(v.vd * 100),
-                int(math.degrees(v.yaw) % 360 * 100),
-            )
-        elif name == "ATTITUDE":
-            # the model's tilt vector (towards north, east) in the body frame
-            cy, sy = math.cos(v.yaw), math.sin(v.yaw)
-            forward = cy * v.tilt_n + sy * v.tilt_e
-            right = -sy * v.tilt_n + cy * v.tilt_e
-            mav.attitude_send(ms, right, -forward, v.yaw, 0.0, 0.0, 0.0)
-        elif name == "EXTENDED_SYS_STATE":
-            mav.extended_sys_state_send(0, int(v.landed_state))
-        elif name == "SYS_STATUS":
-            health = _SENSORS | (_PREARM if v.ready else 0)
-            mav.sys_status_send(
-                _SENSORS | _PREARM,
-                _SENSORS | _PREARM,
-                health,
-                200,  # 20 % load
-                16_200,  # mV
-                -1,
-                self._battery_percent(),
-                0,
-                0,
-                0,
-                0,
-                0,
-                0,
-            )
-        elif name == "BATTERY_STATUS":
-            cells = [4050] * 4 + [0xFFFF] * 6
-            mav.battery_status_send(0, 0, 0, 2500, cells, -1, -1, -1, self._battery_percent())
-        elif name == "GPS_RAW_INT":
-            lat, lon = latlon_at(c.home_lat, c.home_lon, v.n, v.e)
-            mav.gps_raw_int_send(
-                int(v.t * 1e6),
-                3,  # 3D fix
-                int(lat * 1e7),
-                int(lon * 1e7),
-                int((c.home_alt + v.height) * 1000),
-                80,
-                120,
-                int(math.hypot(v.vn, v.ve) * 100),
-                0xFFFF,
-                12,
-            )
-        elif name == "HOME_POSITION":
-            mav.home_position_send(
-                int(c.home_lat * 1e7),
-                int(c.home_lon * 1e7),
-                int(c.home_alt * 1000),
-                0.0,
-                0.0,
-                v.ground_down,
-                [1.0, 0.0, 0.0, 0.0],
-                0.0,
-                0.0,
-                0.0,
-            )
-        elif name == "AUTOPILOT_VERSION":
-            mav.autopilot_version_send(
-                0xE4EF,  # PX4's capability bits (mission int, command int, param float, ...)
-                (1 << 24) | (16 << 16) | (0 << 8) | 255,  # "v1.16.0" release
-                0,
-                0,
-                0,
-                [0] * 8,
-                [0] * 8,
-                [0] * 8,
-                0,
-                0,
-                1000 + self.cfg.sysid,
-            )
+        """Send one message of the stream ``name`` (each has its own method below)."""
+        getattr(self, f"_send_{name.lower()}")(int(self.vehicle.t * 1000) & 0xFFFFFFFF)
+
+    def _send_heartbeat(self, ms: int) -> None:
+        v = self.vehicle
+        main, sub = _MODE_TO_PX4[v.mode]
+        flags = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED
+        if main in (4, 6):
+            flags |= MAV_MODE_FLAG_GUIDED_ENABLED
+        if main == 4:
+            flags |= MAV_MODE_FLAG_AUTO_ENABLED
+        if v.armed:
+            flags |= MAV_MODE_FLAG_SAFETY_ARMED
+        self._mav.heartbeat_send(
+            MAV_TYPE_QUADROTOR,
+            MAV_AUTOPILOT_PX4,
+            flags,
+            px4_custom_mode(main, sub),
+            MAV_STATE_ACTIVE if v.armed else MAV_STATE_STANDBY,
+        )
+
+    def _send_local_position_ned(self, ms: int) -> None:
+        v = self.vehicle
+        noise = self._rng.standard_normal(3) * self.cfg.pos_noise_m
+        self._mav.local_position_ned_send(
+            ms, v.n + noise[0], v.e + noise[1], v.d + 0.5 * noise[2], v.vn, v.ve, v.vd
+        )
+
+    def _send_global_position_int(self, ms: int) -> None:
+        v, c = self.vehicle, self.cfg
+        lat, lon = latlon_at(c.home_lat, c.home_lon, v.n, v.e)
+        self._mav.global_position_int_send(
+            ms,
+            int(lat * 1e7),
+            int(lon * 1e7),
+            int((c.home_alt + v.height) * 1000),
+            int(v.height * 1000),
+            int(v.vn * 100),
+            int(v.ve * 100),
+            int(v.vd * 100),
+            int(math.degrees(v.yaw) % 360 * 100),
+        )
+
+    def _send_attitude(self, ms: int) -> None:
+        # the model's tilt vector (towards north, east) in the body frame
+        v = self.vehicle
+        cy, sy = math.cos(v.yaw), math.sin(v.yaw)
+        forward = cy * v.tilt_n + sy * v.tilt_e
+        right = -sy * v.tilt_n + cy * v.tilt_e
+        self._mav.attitude_send(ms, right, -forward, v.yaw, 0.0, 0.0, 0.0)
+
+    def _send_extended_sys_state(self, ms: int) -> None:
+        self._mav.extended_sys_state_send(0, int(self.vehicle.landed_state))
+
+    def _send_sys_status(self, ms: int) -> None:
+        health = _SENSORS | (_PREARM if self.vehicle.ready else 0)
+        load, millivolts = 200, 16_200  # 20 % load, a 4S pack
+        present = _SENSORS | _PREARM
+        self._mav.sys_status_send(
+            present,
+            present,
+            health,
+            load,
+            millivolts,
+            -1,
+            self._battery_percent(),
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+
+    def _send_battery_status(self, ms: int) -> None:
+        cells = [4050] * 4 + [0xFFFF] * 6
+        self._mav.battery_status_send(0, 0, 0, 2500, cells, -1, -1, -1, self._battery_percent())
+
+    def _send_gps_raw_int(self, ms: int) -> None:
+        v, c = self.vehicle, self.cfg
+        lat, lon = latlon_at(c.home_lat, c.home_lon, v.n, v.e)
+        self._mav.gps_raw_int_send(
+            int(v.t * 1e6),
+            3,  # 3D fix
+            int(lat * 1e7),
+            int(lon * 1e7),
+            int((c.home_alt + v.height) * 1000),
+            80,
+            120,
+            int(math.hypot(v.vn, v.ve) * 100),
+            0xFFFF,
+            12,
+        )
+
+    def _send_home_position(self, ms: int) -> None:
+        c = self.cfg
+        self._mav.home_position_send(
+            int(c.home_lat * 1e7),
+            int(c.home_lon * 1e7),
+            int(c.home_alt * 1000),
+            0.0,
+            0.0,
+            self.vehicle.ground_down,
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
+        )
+
+    def _send_autopilot_version(self, ms: int) -> None:
+        self._mav.autopilot_version_send(
+            0xE4EF,  # PX4's capability bits (mission int, command int, param float, ...)
+            (1 << 24) | (16 << 16) | (0 << 8) | 255,  # "v1.16.0" release
+            0,
+            0,
+            0,
+            [0] * 8,
+            [0] * 8,
+            [0] * 8,
+            0,
+            0,
+            1000 + self.cfg.sysid,
+        )
 
     def _battery_percent(self) -> int:
         return max(0, 100 - int(self.vehicle.t / 60.0))  # a slow drain, 1 % per minute
@@ -492,7 +512,12 @@ class TestVehicle:
             vel = tuple(0.0 if not math.isfinite(x) else x for x in vel)  # type: ignore[assignment]
         if pos is not None and not all(math.isfinite(x) for x in pos):
             pos = None
-        self.vehicle.set_offboard_setpoint(pos, vel, float(m.yaw))
+        acc = (0.0, 0.0)
+        if mask & _IGNORE_ACC != _IGNORE_ACC:  # acceleration feed-forward (PX4 uses it)
+            acc = (float(m.afx), float(m.afy))
+            acc = tuple(0.0 if not math.isfinite(x) else x for x in acc)  # type: ignore[assignment]
+            self.accel_setpoints += 1
+        self.vehicle.set_offboard_setpoint(pos, vel, float(m.yaw), acc)
         self.setpoints_received += 1
         self.setpoint_times.append(self.vehicle.t)
 

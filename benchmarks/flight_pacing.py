@@ -1,0 +1,204 @@
+"""How well do the vehicles keep up with the world? Candidates for ``ceda fly``'s pacing and
+setpoints, measured on the calibrated built-in model (issue 18).
+
+Run: ``python benchmarks/flight_pacing.py --candidate NAME='{"field": value, ...}' ...
+[--conditions nominal,hazard] [--seeds 100000-100002] [--out FILE.json]``.
+
+Each candidate is a set of :class:`~ceda.flight.FlightConfig` overrides; ``NAME`` alone
+names one of :data:`PRESETS`. Every candidate flies the same conditions and seeds with the
+shipped CEDA policy (``--policy``), on the kinematic backend (deterministic per seed). Per
+condition it reports the tracking error (mean of the episode means, the largest of any
+episode, the 99th percentile of all samples, the number of excursions above 3 m and what
+preceded each), the share of ticks the world was held (and why), and the checks the issue
+asks for (vehicles physically landed, no collisions). Design on validation seeds (100000+),
+report on evaluation seeds (``ceda fly --sweep --seed 0``). Results are merged into
+``--out`` by candidate name, with the command that produced them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import itertools
+import json
+import sys
+import time
+from collections import Counter
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ceda.cli.common import build_env_config
+from ceda.config import write_text_atomic
+from ceda.flight import Coordinator, EpisodeLog, FlightConfig, KinematicBackend, parse_condition
+from ceda.policies.resolve import resolve_policy
+
+# the candidates measured on the way to the default (docs/flight.md, "Pacing")
+PRESETS: dict[str, dict[str, Any]] = {
+    "hold-cell": {"pacing": "hold", "setpoints": "cell"},  # the earlier default
+    "fixed-cell": {"pacing": "fixed", "setpoints": "cell"},  # the earlier fixed 4 Hz
+    "fixed-path": {"pacing": "fixed", "setpoints": "path"},
+    "hold-path": {"pacing": "hold", "setpoints": "path"},
+    "paced": {},  # the default
+}
+EXCURSION_M = 3.0
+
+
+def _seeds(text: str) -> list[int]:
+    if "-" in text:
+        lo, hi = (int(x) for x in text.split("-"))
+        return list(range(lo, hi + 1))
+    return [int(x) for x in text.split(",")]
+
+
+def excursion_causes(log: EpisodeLog, threshold: float = EXCURSION_M) -> Counter[str]:
+    """What the world did before each excursion of a drone's error above ``threshold``:
+    a move that failed ("stall"), a turn or a reversal of its path, the first steps of the
+    episode ("start"), or none of these ("straight")."""
+    a = log.arrays()
+    err, cells, step = a["error"], a["cells"], a["env_step"]
+    stepped = np.diff(np.concatenate([[0], step])) > 0
+    out: Counter[str] = Counter()
+    for i in range(err.shape[1]):
+        over = np.nan_to_num(err[:, i]) > threshold
+        for t in np.flatnonzero(over & ~np.concatenate([[False], over[:-1]])):
+            seq = cells[np.flatnonzero(stepped[: t + 1])[-8:], i]
+            moves = [tuple(m) for m in np.diff(seq, axis=0)]
+            causes = set()
+            if step[t] < 12:
+                causes.add("start")
+            if any(m == (0, 0) for m in moves[-4:]):
+                causes.add("stall")
+            turns = [m for m in moves[-5:] if m != (0, 0)]
+            if any(p == (-q[0], -q[1]) for p, q in itertools.pairwise(turns)):
+                causes.add("reverse")
+            elif len(set(turns)) > 1:
+                causes.add("turn")
+            out["+".join(sorted(causes)) or "straight"] += 1
+    return out
+
+
+def stop_overshoot(speed: float) -> float:
+    """The calibrated model flying north at ``speed`` m/s (steady: its integrator carries
+    the drag), told to stop where it is: how far beyond it it comes to rest."""
+    from ceda.flight.vehicle import SimMultirotor
+
+    v = SimMultirotor()
+    v.place(0.0, 0.0, 5.0, vn=speed)
+    v.set_offboard_setpoint((0.0, 0.0, v.ground_down - 5.0))
+    far = 0.0
+    for _ in range(400):  # 8 s at 50 Hz
+        v.advance(0.02)
+        v.refresh_offboard_setpoint()
+        far = max(far, v.n)
+    return far
+
+
+def fly(overrides: dict[str, Any], condition: str, seeds: list[int], policy: str) -> dict:
+    cfg = build_env_config("baseline", None)
+    fc = FlightConfig(**overrides)
+    cond = parse_condition([condition])
+    pol = resolve_policy(policy, cond.apply(cfg))
+    backend = KinematicBackend(fc.grid, cfg.zones)
+    coord = Coordinator(backend, pol, cfg, cond, fc)
+    means, maxes, held, samples, causes = [], [], [], [], Counter()
+    checks = {"vehicles_landed": [], "collisions": 0, "aborted": 0, "eta": []}
+    why: Counter[str] = Counter()
+    ticks = 0
+    for seed in seeds:
+        log = asyncio.run(coord.run_episode(seed))
+        s = log.summary()
+        means.append(s["tracking_mean_m"])
+        maxes.append(s["tracking_max_m"])
+        held.append(log.wait_ticks / max(1, log.ticks))
+        err = log.error_array()
+        samples.append(err[np.isfinite(err)])
+        causes += excursion_causes(log)
+        why.update(log.held_why)
+        ticks += log.ticks
+        checks["vehicles_landed"].append(s["vehicles_landed"])
+        checks["collisions"] += int(s["collisions"])
+        checks["aborted"] += int(log.aborted is not None)
+        checks["eta"].append(s["eta"])
+    pooled = np.concatenate(samples)
+    return {
+        "tracking_mean_m": float(np.mean(means)),
+        "tracking_max_m": float(np.max(maxes)),
+        "tracking_p99_m": float(np.percentile(pooled, 99)),
+        "excursions_over_3m": int((pooled > EXCURSION_M).sum()),
+        "held": float(np.mean(held)),
+        "held_why": {k: round(v / ticks, 4) for k, v in sorted(why.items())},
+        "excursion_causes": dict(causes.most_common()),
+        "vehicles_landed_all": bool(all(v == 1.0 for v in checks["vehicles_landed"])),
+        "collisions": checks["collisions"],
+        "aborted": checks["aborted"],
+        "eta": float(np.mean(checks["eta"])),
+        "per_episode": {
+            "seed": seeds,
+            "tracking_mean_m": [round(x, 3) for x in means],
+            "tracking_max_m": [round(x, 3) for x in maxes],
+            "held": [round(x, 3) for x in held],
+        },
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--candidate", action="append", default=[], help="NAME or NAME=JSON")
+    ap.add_argument("--conditions", default="nominal,hazard")
+    ap.add_argument("--seeds", default="100000-100002")
+    ap.add_argument("--policy", default="ceda")
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--stops", action="store_true", help="Also measure stopping overshoots.")
+    args = ap.parse_args(argv)
+    seeds = _seeds(args.seeds)
+    doc: dict[str, Any] = {}
+    if args.out is not None and args.out.exists():
+        doc = json.loads(args.out.read_text())
+    doc.setdefault("candidates", {})
+    if args.stops:
+        from ceda.flight.bound import stop_distance, surprise_bounds
+
+        rows = {}
+        for speed in (4.0, 5.0, 6.0, 7.0, 8.0):
+            rows[f"{speed:g}"] = {
+                "model_overshoot_m": round(stop_overshoot(speed), 3),
+                "braking_bound_m": round(stop_distance(speed), 3),
+                **{f"fixed_{k}_bound_m": round(x, 3) for k, x in surprise_bounds(speed).items()},
+            }
+            print(f"{speed:g} m/s: {rows[f'{speed:g}']}")
+        doc["surprises"] = rows
+    for spec in args.candidate:
+        name, _, text = spec.partition("=")
+        overrides = json.loads(text) if text else PRESETS[name]
+        t0 = time.perf_counter()
+        full = asdict(FlightConfig(**overrides))  # what the overrides meant at the time
+        result: dict[str, Any] = {
+            "overrides": overrides,
+            "config": full,
+            "seeds": seeds,
+            "conditions": {},
+        }
+        for cond in args.conditions.split(","):
+            r = fly(overrides, cond, seeds, args.policy)
+            result["conditions"][cond] = r
+            print(
+                f"{name:>24} {cond:>8}: mean {r['tracking_mean_m']:.2f} max "
+                f"{r['tracking_max_m']:.2f} p99 {r['tracking_p99_m']:.2f} >3m "
+                f"{r['excursions_over_3m']:>3} held {r['held']:.3f} {r['held_why']} "
+                f"{r['excursion_causes']}",
+                flush=True,
+            )
+        result["wall_s"] = round(time.perf_counter() - t0, 1)
+        result["command"] = "python benchmarks/flight_pacing.py " + " ".join(
+            a if " " not in a else repr(a) for a in (argv if argv is not None else sys.argv[1:])
+        )
+        doc["candidates"][name] = result
+        if args.out is not None:
+            write_text_atomic(args.out, json.dumps(doc, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
