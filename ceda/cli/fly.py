@@ -377,6 +377,7 @@ def _print_table(results: dict[str, Any], conds: list[Any]) -> None:
         ("collisions", "collisions", 2),
         ("tracking_mean_m", "track mean m", 2),
         ("tracking_max_m", "track max m", 2),
+        ("held", "held", 2),
         ("landed_all", "world: all landed", 2),
         ("vehicles_landed", "vehicles down", 2),
         ("min_separation_m", "min sep m", 1),

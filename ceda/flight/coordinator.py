@@ -305,6 +305,7 @@ class EpisodeLog:
             "ticks": self.ticks,
             "overruns": self.overruns,
             "wait_ticks": self.wait_ticks,
+            "held": self.wait_ticks / self.ticks if self.ticks else None,
             "held_why": dict(self.held_why),
             "aborted": self.aborted,
             "failsafes": list(self.failsafes),

@@ -44,6 +44,7 @@ _AGGREGATED = (
     "min_separation_m",
     "overruns",
     "wait_ticks",
+    "held",  # share of the ticks the world was held (pacing)
     "flight_s",
     "wall_s",
 )
