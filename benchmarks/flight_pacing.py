@@ -96,6 +96,59 @@ def stop_overshoot(speed: float) -> float:
     return far
 
 
+def path_surprises(conditions: list[str], seeds: list[int], policy: str) -> dict[str, Any]:
+    """How often a moving drone's path changes under it (no flying: the world and the
+    policy only). At each world step the pilot's prediction of the step after next is
+    compared with the move the world will then take; a difference (failed moves aside)
+    is a surprise, counted by what preceded it: a new decision after a delivery, after a
+    patient appeared or expired, after the hazards moved, at the policy's own decision
+    period, or none of these."""
+    from ceda.env.core import VecDroneDeliveryEnv
+    from ceda.flight.pilot import Pilot
+
+    base = build_env_config("baseline", None)
+    causes: Counter[str] = Counter()
+    steps = 0
+    for condition in conditions:
+        cfg = parse_condition([condition]).apply(base)
+        pol = resolve_policy(policy, cfg)
+        for seed in seeds:
+            env = VecDroneDeliveryEnv(1, cfg, seed=[seed], autoreset=False)
+            pol.reset(env)
+            pilot = Pilot(pol, cfg.num_drones, 0, 10)
+            pilot.prepare(env.observations, env)
+            ahead, chosen, cells = pilot.ahead(env, hedge=False), pilot.chosen, env.state.pos[0]
+            while True:
+                before = env.state.status[0].copy()
+                res = env.step(pilot.consume())
+                if res.info["episode_done"][0]:
+                    break
+                now = env.state.status[0]
+                pilot.prepare(res.obs, env)
+                new = pilot.ahead(env, hedge=False)
+                refresh = int(env.state.t[0]) % cfg.hazard_refresh in (0, 1)
+                for i in np.flatnonzero(~env.state.landed[0]):
+                    steps += 1
+                    moved = (env.state.pos[0, i] != cells[i]).any()
+                    if not moved or (new[i, 0] == ahead[i, 1]).all():
+                        continue
+                    if pilot.chosen[i] == chosen[i]:
+                        causes["hazard refresh" if refresh else "other"] += 1
+                    elif ((before == 1) & (now == 2)).any():
+                        causes["decision after a delivery"] += 1
+                    elif ((before == 0) & (now == 1)).any():
+                        causes["decision after a patient appeared"] += 1
+                    elif ((before == 1) & (now == 3)).any():
+                        causes["decision after an expiry"] += 1
+                    else:
+                        causes["decision (refresh or period)"] += 1
+                ahead, chosen, cells = new, pilot.chosen.copy(), env.state.pos[0].copy()
+    return {
+        "drone_steps": steps,
+        "per_1000": {k: round(1000 * v / steps, 2) for k, v in causes.most_common()},
+    }
+
+
 def fly(overrides: dict[str, Any], condition: str, seeds: list[int], policy: str) -> dict:
     cfg = build_env_config("baseline", None)
     fc = FlightConfig(**overrides)
@@ -152,6 +205,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--policy", default="ceda")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--stops", action="store_true", help="Also measure stopping overshoots.")
+    ap.add_argument("--surprises", action="store_true", help="Also count path changes.")
     args = ap.parse_args(argv)
     seeds = _seeds(args.seeds)
     doc: dict[str, Any] = {}
@@ -170,6 +224,15 @@ def main(argv: list[str] | None = None) -> None:
             }
             print(f"{speed:g} m/s: {rows[f'{speed:g}']}")
         doc["surprises"] = rows
+    if args.surprises:
+        doc["path_surprises"] = {
+            "conditions": args.conditions.split(","),
+            "seeds": seeds,
+            **path_surprises(args.conditions.split(","), seeds, args.policy),
+        }
+        print(doc["path_surprises"])
+    if args.out is not None and (args.stops or args.surprises):
+        write_text_atomic(args.out, json.dumps(doc, indent=1) + "\n")
     for spec in args.candidate:
         name, _, text = spec.partition("=")
         overrides = json.loads(text) if text else PRESETS[name]
