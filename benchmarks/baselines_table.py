@@ -1,7 +1,7 @@
 """Render the tables of docs/baselines.md from the evaluation JSON files (no number is
-typed by hand): ``docs/results/baselines_<scenario>.json`` written by ``ceda evaluate
---compare ... --json`` and ``docs/results/baselines_solve_times.json`` written by
-``benchmarks/vrp_solve_times.py``.
+typed by hand): ``docs/results/suite_paper.json`` written by ``ceda evaluate --suite paper
+--compare ... --json`` and ``docs/results/solve_times_paper.json`` written by
+``benchmarks/vrp_solve_times.py --suite paper``.
 
     .venv/bin/python benchmarks/baselines_table.py > /tmp/tables.md
 """
@@ -25,10 +25,9 @@ def _m(summary: dict, key: str, digits: int = 2, ci: bool = False) -> str:
 
 
 def main() -> None:
-    data = {
-        sc: json.loads((RESULTS / f"baselines_{sc}.json").read_text()) for sc in PAPER_SCENARIOS
-    }
-    names = data[PAPER_SCENARIOS[0]]["policies"]
+    suite = json.loads((RESULTS / "suite_paper.json").read_text())
+    data = {sc: {"results": suite["results"][sc]} for sc in PAPER_SCENARIOS}
+    names = suite["policies"]
     print("| policy | " + " | ".join(PAPER_SCENARIOS) + " |")
     print("|---|" + "---:|" * len(PAPER_SCENARIOS))
     for n in names:
@@ -67,19 +66,20 @@ def main() -> None:
             row.append(f"{min(values):.{digits}f}–{max(values):.{digits}f}")
         print(f"| {n} | " + " | ".join(row) + " |")
     print()
-    solve = json.loads((RESULTS / "baselines_solve_times.json").read_text())["results"]
+    solve = json.loads((RESULTS / "solve_times_paper.json").read_text())["results"]
     print(
-        "| scenario | planner | η (replay) | solves | mean solve ms | max solve ms "
-        "| planning ms per decision | time-limit hits |"
+        "| scenario | planner | η (replay) | solves | mean solve ms | p95 solve ms | max solve ms "
+        "| planning ms per decision | fallbacks |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for sc in PAPER_SCENARIOS:
-        for n in ("vrp", "oracle"):
+        for n in ("vrp", "pyvrp", "oracle"):
             st = solve[sc][n]
             print(
                 f"| {sc} | {n} | {st['eta_mean']:.3f} | {st['solves']} | "
-                f"{st['solve_ms_mean']:.2f} | {st['solve_ms_max']:.1f} | "
-                f"{st['plan_ms_per_decision']:.2f} | {st['limit_hits']} |"
+                f"{st['solve_ms_mean']:.2f} | {st['solve_ms_p95']:.2f} | "
+                f"{st['solve_ms_max']:.1f} | {st['plan_ms_per_decision']:.2f} | "
+                f"{st['fallbacks']} |"
             )
 
 
