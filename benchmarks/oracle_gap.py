@@ -3,7 +3,7 @@
 1. **Episodes** (the oracle's optimality gap). Deterministic small worlds (no hazard zone,
    so no move fails; no decay, so weights stay their triage) with the roster known: the
    best η any policy can reach is an exact enumeration over every drone's ordered set of
-   patients (:func:`ceda.planning.exact.episode_optimum`, drone-drone collisions ignored,
+   patients (:func:`ceda.policies.exact.episode_optimum`, drone-drone collisions ignored,
    so it is an upper bound). The oracle plays the same episode; the gap is the optimum's η
    minus the oracle's. A scripted follower flying the optimal plan checks that the
    enumeration's timing is the world's (it must reach the optimum).
@@ -32,10 +32,10 @@ import numpy as np
 
 from ceda import EnvConfig, VecDroneDeliveryEnv
 from ceda.experiments.stats import mean_ci
-from ceda.planning.exact import PlanFollower, episode_optimum, solve_exact
 from ceda.planning.hgs import solve_hgs
 from ceda.planning.routing import solve
 from ceda.policies import make_policy
+from ceda.policies.exact import PlanFollower, episode_optimum, solve_exact
 from ceda.policies.schedulers import FieldCache
 
 SIZES = ((1, 4), (1, 5), (1, 6), (2, 5), (2, 6))

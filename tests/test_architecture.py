@@ -37,6 +37,7 @@ MAX_LINES = 100
 ALLOWED: dict[str, tuple[str, str]] = {
     "ceda.cli.replay.replay_cmd": ("declarative", "`ceda replay`: its option list"),
     "ceda.cli.reproduce.reproduce_cmd": ("declarative", "`ceda reproduce`: its option list"),
+    "ceda.cli.main.evaluate_cmd": ("declarative", "`ceda evaluate`: its option list"),
     "ceda.agents.train.train": (
         "pending",
         "the training loop; split into named phases once the learning issues settle the "
@@ -69,6 +70,9 @@ UPWARD: dict[tuple[str, str], str] = {
     ),
     ("ceda.experiments.jobs", "ceda.agents.config"): "the multi-seed `ceda train` job",
     ("ceda.experiments.jobs", "ceda.agents.train"): "the multi-seed `ceda train` job",
+    ("ceda.experiments.suite", "ceda.cli.tables"): (
+        "`ceda evaluate --suite` prints its one table with the CLI's table helper"
+    ),
     ("ceda.policies.follower_reference", "ceda.agents.actions"): (
         "the frozen pre-batching follower subclasses TargetActions; only tests and "
         "`ceda bench` import it (it would sit better above agents)"

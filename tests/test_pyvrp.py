@@ -13,11 +13,11 @@ from ceda import EnvConfig
 from ceda.env import Action, PatientStatus, VecDroneDeliveryEnv
 from ceda.experiments.evaluate import run_episodes
 from ceda.planning import hgs as hgs_module
-from ceda.planning.exact import solve_exact
 from ceda.planning.hgs import HGSSettings, ScaledProblem, solve_hgs
 from ceda.planning.routing import RoutingError, RoutingProblem
 from ceda.policies import make_policy
 from ceda.policies import vrp as vrp_module
+from ceda.policies.exact import solve_exact
 from ceda.policies.vrp import expiry_weight
 from tests.conftest import clear_patients, place_patient, quiet_config, set_drones
 
@@ -309,7 +309,7 @@ def test_hgs_module_states_its_pin():
 def test_the_episode_optimum_is_reached_by_its_plan_and_bounds_the_oracle():
     """In a deterministic world the enumeration's best η is flown exactly by a scripted
     follower (so its timing is the world's), and no policy exceeds it."""
-    from ceda.planning.exact import PlanFollower, deterministic, episode_optimum
+    from ceda.policies.exact import PlanFollower, deterministic, episode_optimum
 
     cfg = EnvConfig(
         width=12,

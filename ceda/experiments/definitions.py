@@ -15,14 +15,18 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ceda.config import PAPER_SCENARIOS, EnvConfig, apply_overrides
 from ceda.env.observation import ABLATION_GROUPS
 from ceda.errors import CedaError
+from ceda.experiments.stats import mean_ci
 
 EXPERIMENTS = ("baselines", "stress", "ablation", "curves", "trajectory", "fleet", "stats", "hard")
 BASELINE_POLICIES = (
@@ -450,9 +454,7 @@ def build_plan(opts: Options) -> Plan:
                 f"{', '.join(map(str, missing))} need their own checkpoints "
                 "(--fleet-policy N=CHECKPOINT)."
             )
-    if "hard" in experiments:  # the hard suite, beyond the paper (ceda.experiments.suite)
-        from ceda.experiments.suite import hard_jobs
-
+    if "hard" in experiments:  # the hard suite, beyond the paper (docs/benchmark.md)
         jobs += hard_jobs(opts, learned, notes)
     if opts.overrides:
         notes.append(
@@ -461,3 +463,72 @@ def build_plan(opts: Options) -> Plan:
             + ": the numbers are not the paper's configuration."
         )
     return Plan(opts, experiments, learned, primary, jobs, notes, fleet_learned)
+
+
+# ------------------------------------------------------------------- the hard suite
+# (here, not in ceda.experiments.suite, so the suite runner, the report and this module
+# import in one direction)
+
+# the online policies the calibration takes the best of (issue 15): no learned policy,
+# no floor, no clairvoyance
+ONLINE = ("naive_nnpw", "smart_edf", "smart_nnpw", "slf", "pds", "vrp", "pyvrp")
+REFERENCE = "oracle"
+FLOORS = ("random", "random_targets")
+
+
+def calibration(by_policy: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
+    """Best online policy (highest mean η among :data:`ONLINE`) and the oracle's margin
+    over it on the same episodes: the mean of the paired per-episode differences with its
+    95 % CI. ``None`` unless the oracle and at least one online policy ran."""
+    online = [n for n in ONLINE if n in by_policy]
+    if REFERENCE not in by_policy or not online:
+        return None
+
+    def etas(name: str) -> np.ndarray:
+        return np.array([r["eta"] for r in by_policy[name]["episodes"]], dtype=np.float64)
+
+    best = max(online, key=lambda n: float(etas(n).mean()))
+    gap = mean_ci(list(etas(REFERENCE) - etas(best)))
+    floors = {n: float(etas(n).mean()) for n in FLOORS if n in by_policy}
+    return {
+        "best_online": best,
+        "best_online_eta": float(etas(best).mean()),
+        "oracle_eta": float(etas(REFERENCE).mean()),
+        "gap": gap,
+        "floors": floors,
+    }
+
+
+# what `ceda reproduce` runs on the hard suite: the floors, every online policy, the oracle
+HARD_POLICIES = ("random", "random_targets", *ONLINE, REFERENCE)
+
+
+def hard_jobs(opts: Any, learned: Any, notes: list[str]) -> list[Job]:
+    """The ``hard`` experiment of ``ceda reproduce``: :data:`HARD_POLICIES` (and the
+    learned policy where its input size fits the world) on every hard scenario, with the
+    reproduction's episodes, seeds, chunks and ``--set`` overrides."""
+    from ceda.config import HARD_SCENARIOS
+    from ceda.policies.resolve import resolve_policy
+
+    jobs: list[Job] = []
+    unfit: list[str] = []
+    for scenario in HARD_SCENARIOS:
+        cfg = scenario_config(scenario, opts.overrides)
+        refs = [heuristic(p) for p in HARD_POLICIES]
+        if learned is not None:
+            try:
+                resolve_policy(learned.spec, cfg)
+                refs.insert(0, learned.ref())
+            except CedaError as exc:
+                sizes = re.findall(
+                    r"num_(?:drones|patients): checkpoint has \d+, config needs \d+", str(exc)
+                )
+                unfit.append(f"{scenario} ({'; '.join(sizes) or exc})")
+        for ref in refs:
+            jobs += episode_jobs("hard", scenario, cfg, ref, opts)
+    if unfit:
+        notes.append(
+            f"The learned policy {learned.spec!r} is not in the hard-suite section where its "
+            "input size does not fit the world: " + "; ".join(unfit) + "."
+        )
+    return jobs

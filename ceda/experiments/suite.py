@@ -17,26 +17,24 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from ceda.config import SUITES, EnvConfig, apply_overrides, write_text_atomic
 from ceda.errors import CedaError
-from ceda.experiments.definitions import Job, PolicyRef, file_digest, seed_ranges
-from ceda.experiments.stats import mean_ci, summarize
+from ceda.experiments.definitions import (
+    Job,
+    PolicyRef,
+    calibration,
+    file_digest,
+    seed_ranges,
+)
+from ceda.experiments.stats import summarize
 
 SUITE_FORMAT = "ceda-suite"
 SUITE_VERSION = 1
-# the online policies the calibration takes the best of (issue 15): no learned policy,
-# no floor, no clairvoyance
-ONLINE = ("naive_nnpw", "smart_edf", "smart_nnpw", "slf", "pds", "vrp", "pyvrp")
-REFERENCE = "oracle"
-FLOORS = ("random", "random_targets")
 DEFAULT_CHUNK = 25
 
 
@@ -187,29 +185,6 @@ def document(
     }
 
 
-def calibration(by_policy: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
-    """Best online policy (highest mean η among :data:`ONLINE`) and the oracle's margin
-    over it on the same episodes: the mean of the paired per-episode differences with its
-    95 % CI. ``None`` unless the oracle and at least one online policy ran."""
-    online = [n for n in ONLINE if n in by_policy]
-    if REFERENCE not in by_policy or not online:
-        return None
-
-    def etas(name: str) -> np.ndarray:
-        return np.array([r["eta"] for r in by_policy[name]["episodes"]], dtype=np.float64)
-
-    best = max(online, key=lambda n: float(etas(n).mean()))
-    gap = mean_ci(list(etas(REFERENCE) - etas(best)))
-    floors = {n: float(etas(n).mean()) for n in FLOORS if n in by_policy}
-    return {
-        "best_online": best,
-        "best_online_eta": float(etas(best).mean()),
-        "oracle_eta": float(etas(REFERENCE).mean()),
-        "gap": gap,
-        "floors": floors,
-    }
-
-
 def table_rows(doc: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the one suite table: a row per policy, a column per scenario,
     cells ``η mean ± 95 % CI half-width``; then the best online policy and the gap."""
@@ -300,41 +275,3 @@ def rich_table(doc: dict[str, Any]) -> Any:
     for row in rows:
         table.add_row(*row)
     return table
-
-
-# --------------------------------------------------------------------------- reproduce
-
-# what `ceda reproduce` runs on the hard suite: the floors, every online policy, the oracle
-HARD_POLICIES = ("random", "random_targets", *ONLINE, REFERENCE)
-
-
-def hard_jobs(opts: Any, learned: Any, notes: list[str]) -> list[Job]:
-    """The ``hard`` experiment of ``ceda reproduce``: :data:`HARD_POLICIES` (and the
-    learned policy where its input size fits the world) on every hard scenario, with the
-    reproduction's episodes, seeds, chunks and ``--set`` overrides."""
-    from ceda.config import HARD_SCENARIOS
-    from ceda.experiments.definitions import episode_jobs, heuristic, scenario_config
-    from ceda.policies.resolve import resolve_policy
-
-    jobs: list[Job] = []
-    unfit: list[str] = []
-    for scenario in HARD_SCENARIOS:
-        cfg = scenario_config(scenario, opts.overrides)
-        refs = [heuristic(p) for p in HARD_POLICIES]
-        if learned is not None:
-            try:
-                resolve_policy(learned.spec, cfg)
-                refs.insert(0, learned.ref())
-            except CedaError as exc:
-                sizes = re.findall(
-                    r"num_(?:drones|patients): checkpoint has \d+, config needs \d+", str(exc)
-                )
-                unfit.append(f"{scenario} ({'; '.join(sizes) or exc})")
-        for ref in refs:
-            jobs += episode_jobs("hard", scenario, cfg, ref, opts)
-    if unfit:
-        notes.append(
-            f"The learned policy {learned.spec!r} is not in the hard-suite section where its "
-            "input size does not fit the world: " + "; ".join(unfit) + "."
-        )
-    return jobs

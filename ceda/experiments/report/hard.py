@@ -4,6 +4,7 @@ hard scenario, the best online policy and the oracle's margin over it."""
 from __future__ import annotations
 
 from ceda.config import HARD_SCENARIOS
+from ceda.experiments.definitions import HARD_POLICIES, calibration
 from ceda.experiments.report.common import (
     Report,
     cell,
@@ -14,7 +15,6 @@ from ceda.experiments.report.common import (
     summary_row,
     write_csv,
 )
-from ceda.experiments.suite import HARD_POLICIES, calibration
 
 
 def section_hard(rep: Report) -> None:
