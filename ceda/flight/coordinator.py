@@ -4,23 +4,26 @@
 :class:`~ceda.env.core.VecDroneDeliveryEnv` stays the single source of truth for the
 task: its step decides every drone's cell (move failures in wind and low-signal cells,
 blocked moves, collisions, landing eligibility), and deliveries, timers, spawning, hazards
-and battery are the world's. Each tick the coordinator then commands every vehicle to
-the centre of the cell the world put it in; the vehicles only *execute*. Telemetry comes
-back every tick and is used for the tracking error (the gap between the vehicle and the
-cell the world believes it is in), the physical separation between vehicles, the
-failsafes, and optionally (``sync_tolerance_m``) to hold the world's clock until the
-vehicles have caught up with it. A world collision therefore means "the task-level model
-refused the move", never a physical contact, and the tracking error is the measure of how
-well the physical execution matches the model.
+and battery are the world's. The coordinator decides only *when* the world takes its next
+step (``pacing``), never what a step does, and leads the vehicles towards the cells the
+world puts them in; the vehicles only *execute*. Telemetry comes back every tick and is
+used for the tracking error (the gap between the vehicle and the cell the world believes
+it is in), the physical separation between vehicles, the failsafes and the pacing. A
+world collision therefore means "the task-level model refused the move", never a
+physical contact, and the tracking error is the measure of how well the physical
+execution matches the model.
 
 **Tick (``tick_hz``, 4 Hz).** Read every vehicle's telemetry (this is also the *end* of
-the previous tick: its tracking error is measured now), choose actions from the world's
-observation, pass them through the delay queue, step the world with the action due now,
-turn each airborne drone's cell into a position setpoint with a velocity feed-forward of
-half a cell per tick (so the vehicle starts moving at once instead of lagging its position
-P-controller behind a staircase; the full cell per tick overshoots when the policy
-alternates between two cells), and send the setpoints. A drone the world has just landed (``LAND``
-on its own zone) is commanded to land and, once on the ground, to disarm.
+the previous tick: its tracking error is measured now); if the world's next moves are not
+known yet, ask the policy through the delay queue (:class:`~ceda.flight.pilot.Pilot`);
+let the pacing decide whether the world takes them now — ``paced`` (default): when that
+leaves the worst vehicle no further from its cell, ``hold``: unless a vehicle lags its
+cell by more than ``sync_tolerance_m``, ``fixed``: always — and if it does, step it,
+command the drones it has just landed (``LAND`` on their own zone) to land, and ask the
+policy for the next step's moves at once; then stream the setpoints until the tick's end
+(``path``: position, velocity and acceleration along a smooth curve through the cells
+flown and ahead, at a pace shared by all vehicles, :mod:`ceda.flight.reference`;
+``cell``: the cell's centre with a velocity feed-forward, once). docs/flight.md, "Pacing".
 
 **Phases.** connect (by the backend, once) -> arm (retried until the autopilot is ready)
 -> take off -> offboard (setpoints streamed first) -> reposition to the start cells ->
