@@ -216,18 +216,22 @@ class EnvConfig:
         if zones is None:
             default_landing_zones(self.num_drones, self.width, self.height)  # raises if too many
             return
-        if len(zones) != self.num_drones:
+        self._check_cells("landing_zones", zones)
+
+    def _check_cells(self, name: str, cells: tuple[tuple[int, int], ...]) -> None:
+        """One in-grid (x, y) cell per drone, all distinct (``env.<name>``)."""
+        if len(cells) != self.num_drones:
             raise ConfigError(
-                f"env.landing_zones has {len(zones)} entries, but env.num_drones = "
+                f"env.{name} has {len(cells)} entries, but env.num_drones = "
                 f"{self.num_drones}: give one (x, y) cell per drone"
             )
-        for i, zone in enumerate(zones):
-            if len(zone) != 2:
-                raise ConfigError(f"env.landing_zones[{i}] = {zone!r} must be an (x, y) pair")
-            _check_int(f"env.landing_zones[{i}].x", zone[0], 0, self.width - 1)
-            _check_int(f"env.landing_zones[{i}].y", zone[1], 0, self.height - 1)
-        if len(set(map(tuple, zones))) != len(zones):
-            raise ConfigError(f"env.landing_zones = {zones!r} must be distinct cells")
+        for i, cell in enumerate(cells):
+            if len(cell) != 2:
+                raise ConfigError(f"env.{name}[{i}] = {cell!r} must be an (x, y) pair")
+            _check_int(f"env.{name}[{i}].x", cell[0], 0, self.width - 1)
+            _check_int(f"env.{name}[{i}].y", cell[1], 0, self.height - 1)
+        if len(set(map(tuple, cells))) != len(cells):
+            raise ConfigError(f"env.{name} = {cells!r} must be distinct cells")
 
     def _check_start_cells(self) -> None:
         starts = self.start_cells
@@ -238,18 +242,7 @@ class EnvConfig:
                 f"env.start_cells = {starts!r} is not allowed: give one (x, y) cell per drone, "
                 "'zones', or null for the default"
             )
-        if len(starts) != self.num_drones:
-            raise ConfigError(
-                f"env.start_cells has {len(starts)} entries, but env.num_drones = "
-                f"{self.num_drones}: give one (x, y) cell per drone"
-            )
-        for i, cell in enumerate(starts):
-            if len(cell) != 2:
-                raise ConfigError(f"env.start_cells[{i}] = {cell!r} must be an (x, y) pair")
-            _check_int(f"env.start_cells[{i}].x", cell[0], 0, self.width - 1)
-            _check_int(f"env.start_cells[{i}].y", cell[1], 0, self.height - 1)
-        if len(set(map(tuple, starts))) != len(starts):
-            raise ConfigError(f"env.start_cells = {starts!r} must be distinct cells")
+        self._check_cells("start_cells", starts)
         zones = self.zones
         for i, cell in enumerate(starts):
             for j, zone in enumerate(zones):
