@@ -277,7 +277,8 @@ def bench_training(quick: bool, repeats: int) -> list[dict[str, Any]]:
             env_rates.append(res.counters.env_steps / wall)
             upd_rates.append(res.counters.updates / wall)
         rows.append(_row(f"{preset}: training end to end", env_rates, "env-steps/s"))
-        rows.append(_row(f"{preset}: training end to end", upd_rates, "updates/s"))
+        if any(upd_rates):  # a quick `targets` run can end before its first update
+            rows.append(_row(f"{preset}: training end to end", upd_rates, "updates/s"))
     full = JointReplayBuffer(50_000, 2, EnvConfig().obs_dim)
     nbytes = sum(
         getattr(full, f).nbytes
