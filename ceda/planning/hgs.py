@@ -219,14 +219,7 @@ def solve_hgs(
     feasible = [sc.fits(k, [], v) for k in range(v)]
     use = [k for k in range(v) if feasible[k]]
     served = [j for j in range(p) if sc.open[j] <= sc.latest(j, use, v)]
-    result = RoutingResult(
-        routes=[[] for _ in range(v)],
-        arrival=[[] for _ in range(v)],
-        dropped=list(range(p)),
-        feasible=feasible,
-        found=True,
-        solve_s=0.0,
-    )
+    result = RoutingResult.empty(v, p, feasible)
     if not use or not served:
         return result
     model = _Model(sc, use, served, v, settings.slack)

@@ -146,6 +146,18 @@ class RoutingResult:
     objective: int = 0
     status: str = ""  # OR-Tools' RoutingSearchStatus name, "" when no solve was needed
 
+    @classmethod
+    def empty(cls, vehicles: int, patients: int, feasible: list[bool]) -> RoutingResult:
+        """No route for anyone, every patient dropped (before or without a solve)."""
+        return cls(
+            routes=[[] for _ in range(vehicles)],
+            arrival=[[] for _ in range(vehicles)],
+            dropped=list(range(patients)),
+            feasible=feasible,
+            found=True,
+            solve_s=0.0,
+        )
+
     @property
     def hit_limit(self) -> bool:
         """Whether the time limit stopped the search (the plan may then vary with timing)."""
@@ -188,14 +200,7 @@ def solve(problem: RoutingProblem, settings: SolverSettings | None = None) -> Ro
     feasible = [bool(travel[k, v + k] <= end_by[k] and direct[k] <= capacity[k]) for k in range(v)]
     use = [k for k in range(v) if feasible[k]]
     served = [j for j in range(p) if open_t[j] <= close_t[j]]
-    result = RoutingResult(
-        routes=[[] for _ in range(v)],
-        arrival=[[] for _ in range(v)],
-        dropped=list(range(p)),
-        feasible=feasible,
-        found=True,
-        solve_s=0.0,
-    )
+    result = RoutingResult.empty(v, p, feasible)
     if not use or not served:
         return result
     # the solver sees feasible vehicles and possible patients only, renumbered
