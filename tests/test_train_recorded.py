@@ -32,7 +32,10 @@ TIMING = {"env_steps_per_s", "updates_per_s", "wall_s", "train_wall_s"}
 
 
 def _env(**over: Any) -> dict[str, Any]:
-    base = dict(num_patients=2, n_init=2, horizon=14, num_obstacles=4, spawn_interval=5)
+    # default start cells (off the landing zones): drones must fly before LAND ends them
+    base = dict(
+        num_patients=2, n_init=2, horizon=14, num_obstacles=4, spawn_interval=5, start_cells=None
+    )
     return quiet_config(**{**base, **over}).to_dict()
 
 
@@ -81,7 +84,7 @@ RUNS: dict[str, tuple[TrainConfig, int | None]] = {
         ),
         None,
     ),
-    "step_budget": (_cfg(num_envs=2, max_env_steps=60, eval_every=0), None),
+    "step_budget": (_cfg(num_envs=2, episodes=50, max_env_steps=60, eval_every=0), None),
     "resumed": (_cfg(num_envs=2, episodes=7), 3),
 }
 
