@@ -2,17 +2,24 @@
 ``ceda evaluate`` wrote (no number is typed by hand):
 
     for s in baseline high_network_stress fast_decay slow_decay dense_patients sparse_patients; do
-      ceda evaluate --compare ceda,naive_nnpw,smart_edf,smart_nnpw,slf,pds,vrp,oracle \\
+      ceda evaluate \\
+        --compare ceda,random_targets,naive_nnpw,smart_edf,smart_nnpw,slf,pds,vrp,oracle \\
         --execution both --scenario $s --episodes 100 --seed 0 \\
         --json docs/results/model_card_$s.json
     done
     .venv/bin/python benchmarks/model_card_table.py > /tmp/tables.md
+
+The last table is paired: every policy played the same seeds, so CEDA's per-episode η minus
+another policy's on the same episode has a far tighter interval than two separate means.
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+
+import numpy as np
+from scipy import stats
 
 from ceda.config import PAPER_SCENARIOS
 
@@ -32,6 +39,29 @@ def ci(s: dict, key: str, digits: int = 3) -> str:
     v = s[key]
     half = (v["ci95_high"] - v["ci95_low"]) / 2
     return f"{v['mean']:.{digits}f} ± {half:.{digits}f}"
+
+
+def paired(data: dict, learned: str, names: list[str]) -> None:
+    """CEDA's η minus each other policy's, episode by episode (same seeds): mean ± 95 %
+    Student-t half-width, and the two-sided Wilcoxon signed-rank p (ties to 0 dropped)."""
+    others = [n for n in names if n.split(":")[0] != learned.split(":")[0]]
+    print(
+        f"paired η difference, {learned} minus each policy (same 100 episodes; mean ± 95% CI "
+        "half-width, Wilcoxon signed-rank p):\n"
+    )
+    print("| minus | " + " | ".join(PAPER_SCENARIOS) + " |")
+    print("|---|" + "---:|" * len(PAPER_SCENARIOS))
+    for n in others:
+        row = []
+        for sc in PAPER_SCENARIOS:
+            res = data[sc]["results"]
+            a = np.array([e["eta"] for e in res[learned]["episodes"]])
+            d = a - np.array([e["eta"] for e in res[n]["episodes"]])
+            half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))
+            p = stats.wilcoxon(d).pvalue if np.any(d != 0) else 1.0
+            row.append(f"{d.mean():+.3f} ± {half:.3f} (p {p:.2g})")
+        print(f"| {n} | " + " | ".join(row) + " |")
+    print()
 
 
 def main() -> None:
@@ -76,6 +106,7 @@ def main() -> None:
             ]
             print(f"| {n} | " + " | ".join(cells) + " |")
         print()
+    paired(data, learned, names)
 
 
 if __name__ == "__main__":
