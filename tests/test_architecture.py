@@ -38,11 +38,6 @@ ALLOWED: dict[str, tuple[str, str]] = {
     "ceda.cli.replay.replay_cmd": ("declarative", "`ceda replay`: its option list"),
     "ceda.cli.reproduce.reproduce_cmd": ("declarative", "`ceda reproduce`: its option list"),
     "ceda.cli.main.evaluate_cmd": ("declarative", "`ceda evaluate`: its option list"),
-    "ceda.agents.train.train": (
-        "pending",
-        "the training loop; split into named phases once the learning issues settle the "
-        "trainer's shape (issue 17), bit-identical against a recorded run",
-    ),
 }
 
 
