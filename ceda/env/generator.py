@@ -140,9 +140,7 @@ def cluster_cells(
     free = allowed.reshape(-1).copy()
     cells = np.flatnonzero(free)
     if len(cells) < m:
-        raise ConfigError(
-            f"env.num_patients = {m} exceeds the {len(cells)} cells patients may use"
-        )
+        raise ConfigError(f"env.num_patients = {m} exceeds the {len(cells)} cells patients may use")
     centre = rng.choice(cells, size=sites, replace=sites > len(cells))
     cy, cx = np.divmod(centre, w)
     ys, xs = np.divmod(np.arange(h * w), w)
