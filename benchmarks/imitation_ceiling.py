@@ -57,6 +57,7 @@ from ceda.agents.network import QNetwork
 from ceda.config import EnvConfig, write_text_atomic
 from ceda.env.core import VecDroneDeliveryEnv
 from ceda.env.observation import ObservationLayout
+from ceda.env.types import Action, PatientStatus
 from ceda.experiments.stats import summarize
 from ceda.policies.schedulers import SmartScheduler
 
@@ -85,6 +86,7 @@ class Batch:
     active: np.ndarray  # bool[T, N], airborne (in a world still playing a wanted episode)
     tags: dict[str, np.ndarray]  # bool[T, N] each
     seed: np.ndarray  # int64[T], episode seed of the step
+    on_path: np.ndarray  # bool[T, N, 5], moves as good as the expert's (on_path_moves)
 
     @staticmethod
     def cat(parts: list[Batch]) -> Batch:
@@ -97,6 +99,7 @@ class Batch:
             c([p.active for p in parts]),
             {k: c([p.tags[k] for p in parts]) for k in TAGS},
             c([p.seed for p in parts]),
+            c([p.on_path for p in parts]),
         )
 
     def take(self, rows: np.ndarray) -> Batch:
@@ -108,6 +111,7 @@ class Batch:
             self.active[rows],
             {k: v[rows] for k, v in self.tags.items()},
             self.seed[rows],
+            self.on_path[rows],
         )
 
 
@@ -182,6 +186,33 @@ def memoryless_actions(
     return fresh.act(obs, env)
 
 
+def on_path_moves(
+    expert: SmartScheduler, env: VecDroneDeliveryEnv, label: np.ndarray, active: np.ndarray
+) -> np.ndarray:
+    """``bool[B, N, 5]``: the expert's move and, for a drone flying to a target (its
+    claimed patient, or its own zone when returning or when nothing is left to serve), every
+    other move onto a cheapest hazard-aware path there. The expert's first-move rule takes
+    one of those (ties by action order), so predicting another is a harmless disagreement;
+    a hovering or landing drone has only the expert's move."""
+    s, cfg, f = env.state, env.cfg, expert._follower
+    b, n = label.shape
+    here = s.pos[..., 1] * cfg.width + s.pos[..., 0]
+    has = expert._claims >= 0
+    slot = np.where(has, n + expert._claims, np.arange(n))
+    to_come = ((s.status == PatientStatus.PENDING) | (s.status == PatientStatus.ACTIVE)).any(1)
+    hover = ~has & ~expert._returning & to_come[:, None]
+    fly = active & ~hover & (label != Action.LAND)
+    good = np.zeros((b, n, 5), dtype=bool)
+    np.put_along_axis(good, label[..., None], True, axis=-1)
+    if fly.any():
+        wi, di = np.nonzero(fly)
+        cells = f.neighbours(here)[wi, di]  # [K, 4], the blocked sentinel where blocked
+        total = f.enter[wi[:, None], cells] + f.values("steps", wi, slot[wi, di], cells)
+        best = total.min(axis=1, keepdims=True)
+        good[wi, di, :4] |= np.isfinite(total) & (total <= best + 1e-9 * np.abs(best))
+    return good
+
+
 class Recorder:
     """Labels and tags every world-step of a :func:`collect` run."""
 
@@ -212,6 +243,7 @@ class Recorder:
                 active=active,
                 tags=tag_steps(env, expert, self.since_change < 3, active),
                 seed=seed_of.copy(),
+                on_path=on_path_moves(expert, env, label, active),
             )
         )
         return label
@@ -228,6 +260,7 @@ class Recorder:
             cat([p["active"] for p in q]),
             {k: cat([p["tags"][k] for p in q]) for k in TAGS},
             cat([p["seed"] for p in q]),
+            cat([p["on_path"] for p in q]),
         )
         return b.take(np.flatnonzero(b.active.any(-1)))
 
@@ -314,8 +347,9 @@ def accuracy(
 ) -> dict[str, dict[str, float]]:
     """Agreement with the expert per tag over counted airborne drone-steps: the greedy
     masked prediction (``net``, how the learner flies) and unmasked (``net_unmasked``),
-    the memoryless expert, and the share of expert labels the mask allows; also each
-    tag's share of the steps."""
+    the memoryless expert, and the share of expert labels the mask allows; ``net_on_path``
+    also counts a prediction onto another cheapest path to the expert's target as right
+    (:func:`on_path_moves`); also each tag's share of the steps."""
     with torch.no_grad():
         q = torch.cat([net(x[i : i + 8192]) for i in range(0, len(x), 8192)])
     legal_np = legal_actions(b.obs, layout)
@@ -336,6 +370,7 @@ def accuracy(
             "share": k / total,
             "net": agree(pred == b.label),
             "net_unmasked": agree(raw == b.label),
+            "net_on_path": agree(np.take_along_axis(b.on_path, pred[..., None], -1)[..., 0]),
             "memoryless_expert": agree(b.memoryless == b.label),
             "expert_legal": agree(legal),
         }
@@ -351,8 +386,14 @@ def train_accuracy(
 
 
 def summary(metrics: list[dict[str, Any]]) -> dict[str, float]:
+    """Episode means; the share of episodes with any drone collision too (a deadlock of
+    two drones pushing into each other adds hundreds to one episode's count)."""
     s = summarize(metrics)
-    return {k: s[k]["mean"] for k in KEYS if k in s}
+    out = {k: s[k]["mean"] for k in KEYS if k in s}
+    out["episodes_with_drone_collision"] = float(
+        np.mean([m["drone_collisions"] > 0 for m in metrics])
+    )
+    return out
 
 
 def scalars(row: dict[str, Any]) -> dict[str, Any]:
