@@ -87,10 +87,12 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
             f"checkpoint {str(p)!r} has format version {data.get('format_version')!r}; "
             f"this ceda reads version {FORMAT_VERSION}"
         )
-    for key in ("config", "signature", "model"):
+    # a token-set network (ceda.agents.set_policy) carries its own sizes instead
+    set_net = data.get("kind") == "set"
+    for key in ("model", "d", "heads") if set_net else ("config", "signature", "model"):
         if key not in data:
             raise CheckpointError(f"checkpoint {str(p)!r} lacks its {key!r} entry")
-    if isinstance(data["config"], str):
+    if isinstance(data.get("config"), str):
         data["config"] = json.loads(data["config"])
     return data
 

@@ -34,6 +34,24 @@ Execution = Literal["centralized", "decentralized"]
 EXECUTIONS = ("centralized", "decentralized")
 
 
+def delivered_messages(env: VecDroneDeliveryEnv) -> np.ndarray:
+    """``bool[B, N(receiver), N(sender)]``: which messages arrive this step. A message is
+    lost with probability ``p_fail`` when its sender or receiver is in a low-signal cell
+    (the counter-based stream ``STREAM_MESSAGE``, so runs are reproducible); a drone
+    always knows itself."""
+    s = env.state
+    b, n = s.landed.shape
+    r = env.cfg.view_radius
+    bi = np.arange(b)[:, None]
+    weak = s.signal[bi, s.pos[..., 1] + r, s.pos[..., 0] + r]  # [B, N]
+    pair = weak[:, :, None] | weak[:, None, :]  # receiver or sender in low signal
+    recv, send = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    u = crng.uniform(s.key[:, None, None], s.t[:, None, None], crng.STREAM_MESSAGE, recv * n + send)
+    delivered = ~(pair & (u < env.cfg.p_fail))
+    delivered |= np.eye(n, dtype=bool)[None]
+    return delivered
+
+
 class CedaPolicy:
     """Greedy (or ε-greedy) actions of a Q-network for all drones of all worlds."""
 
@@ -127,18 +145,8 @@ class CedaPolicy:
     def _partner_view(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
         """``[B, N(receiver), N(sender), D]``: what each drone knows of every drone."""
         assert self._seen is not None
-        s = env.state
         b, n, _ = obs.shape
-        r = env.cfg.view_radius
-        bi = np.arange(b)[:, None]
-        weak = s.signal[bi, s.pos[..., 1] + r, s.pos[..., 0] + r]  # [B, N]
-        pair = weak[:, :, None] | weak[:, None, :]  # receiver or sender in low signal
-        recv, send = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-        u = crng.uniform(
-            s.key[:, None, None], s.t[:, None, None], crng.STREAM_MESSAGE, recv * n + send
-        )
-        delivered = ~(pair & (u < env.cfg.p_fail))
-        delivered |= np.eye(n, dtype=bool)[None]
+        delivered = delivered_messages(env)
         off = ~np.eye(n, dtype=bool)[None]
         self.messages_sent += b * n * (n - 1)
         self.messages_lost += int((off & ~delivered).sum())

@@ -353,11 +353,12 @@ def bench_cmd(
 
 def _register_modules() -> None:
     # commands that live in their own modules
-    from ceda.cli import fly, replay, reproduce
+    from ceda.cli import fly, replay, reproduce, train_set
 
     fly.register(app)
     replay.register(app)
     reproduce.register(app)
+    train_set.register(app)
 
 
 _register_modules()

@@ -144,9 +144,14 @@ class BatchedFollower:
     """Fields, the battery rule, first moves, hovering, give-way and separation for all
     worlds of a :class:`~ceda.env.core.VecDroneDeliveryEnv`."""
 
-    def __init__(self) -> None:
+    def __init__(self, extra: int = 0) -> None:
+        """``extra``: target slots beyond zones and patients (slot ``N + M + k``), whose
+        cells the caller keeps in :attr:`extra_cells` (``int64[B, extra]``, flat) before
+        each :meth:`sync`: staging cells a policy may fly to."""
         self._shape: tuple[int, int, int, int] | None = None
         self._cfg: EnvConfig | None = None
+        self.extra = extra
+        self.extra_cells: np.ndarray | None = None
 
     # ------------------------------------------------------------------ bookkeeping
 
@@ -182,6 +187,10 @@ class BatchedFollower:
         if changed.any():
             self._new_epoch(env, np.flatnonzero(changed))
         cells = s.roster.cell[..., 1] * cfg.width + s.roster.cell[..., 0]
+        if self.extra:
+            if self.extra_cells is None or self.extra_cells.shape != (b, self.extra):
+                raise ValueError(f"extra_cells must be int64[{b}, {self.extra}] before sync")
+            cells = np.concatenate([cells, self.extra_cells], axis=1)
         moved = cells != self.slot_cells[:, n:]
         if moved.any():  # a roster's cells are fixed for its episode, unless set by hand
             wi, j = np.nonzero(moved)
@@ -201,7 +210,8 @@ class BatchedFollower:
         self._stale = np.ones(b, bool)
         self._wind = np.zeros_like(env.state.wind)  # the padded planes last seen
         self._signal = np.zeros_like(env.state.signal)
-        self.slot_cells = np.full((b, n + m), -1, np.int64)
+        slots = n + m + self.extra
+        self.slot_cells = np.full((b, slots), -1, np.int64)
         self.slot_cells[:, :n] = self.zone_cells
         # per world: the expected-steps field's leave and enter costs (enter with an inf
         # sentinel, so a blocked neighbour never wins an argmin); energy weights are built
@@ -209,8 +219,8 @@ class BatchedFollower:
         self.enter = np.full((b, c + 1), np.inf)
         self._leave = np.zeros((b, c))
         self._cache: dict[tuple[int, str], Any] = {}  # per world and epoch: energy costs, CSR data
-        self._steps = _FieldStore(b, n + m, c + 1)
-        self._energy = _FieldStore(b, n + m, c + 1)
+        self._steps = _FieldStore(b, slots, c + 1)
+        self._energy = _FieldStore(b, slots, c + 1)
         self._edge_bounds(cfg)
 
     def _edge_bounds(self, cfg: EnvConfig) -> None:
@@ -447,13 +457,22 @@ class BatchedFollower:
             act[wi, di] = np.where(move >= 0, move, _LAND)
         home = hover & (here == cell)
         if home.any():  # step off the zone onto a cell no other drone is on, then back
-            wi, di = np.nonzero(home)
-            cells = nbr[wi, di]  # [K, 4]
-            others = np.arange(n)[None, :] != di[:, None]  # [K, N]
-            taken = ((cells[:, :, None] == here[wi][:, None, :]) & others[:, None, :]).any(2)
-            free = (cells < self.c) & ~taken
-            act[wi, di] = np.where(free.any(axis=1), np.argmax(free, axis=1), _LAND)
+            act = self.step_off(here, home, act, nbr)
         return self._give_way(here, slot, act, airborne, nbr)
+
+    def step_off(
+        self, here: np.ndarray, where: np.ndarray, act: np.ndarray, nbr: np.ndarray
+    ) -> np.ndarray:
+        """Drones ``where`` (``bool[B, N]``) move to their first free neighbour cell that no
+        other drone is on (LAND if none): how a multirotor on the grid holds a position."""
+        n = here.shape[1]
+        wi, di = np.nonzero(where)
+        cells = nbr[wi, di]  # [K, 4]
+        others = np.arange(n)[None, :] != di[:, None]  # [K, N]
+        taken = ((cells[:, :, None] == here[wi][:, None, :]) & others[:, None, :]).any(2)
+        free = (cells < self.c) & ~taken
+        act[wi, di] = np.where(free.any(axis=1), np.argmax(free, axis=1), _LAND)
+        return act
 
     def _give_way(
         self,

@@ -1,0 +1,174 @@
+"""Choices that include positioning, for any M and N (issue 16; beyond the paper).
+
+Per drone, ``A = M + K + 2`` choices: ``j < M`` serve roster patient j (legal while it is
+active); ``M`` hold the current cell; ``M + 1 + k`` fly to staging cell k and hold there;
+``M + 1 + K`` go home and land (legal only while no patient is active or the battery is
+below ``b_low``; flown as "hold" while patients are still to come, as the smart baselines
+do). The staging cells are the free cells nearest to ``K = 5`` fixed points of the map
+(its centre and the centres of its quarters), found once per map.
+
+Moves come from the smart baselines' hazard-aware path follower
+(:class:`~ceda.policies.follower.BatchedFollower`, the staging cells and each drone's
+hold cell as extra target slots), then its separation rule, so no two drones can collide;
+a drone holding a cell steps between it and a free neighbour. The failsafe of
+:class:`~ceda.agents.actions.TargetActions` sits under every choice: a drone whose
+battery or the horizon no longer covers the way home flies home and lands.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ceda.env.types import PatientStatus
+from ceda.errors import CedaError
+from ceda.policies.follower import BatchedFollower
+from ceda.policies.schedulers import MARGIN, SAFETY
+
+if TYPE_CHECKING:
+    from ceda.env.core import VecDroneDeliveryEnv
+
+# fractions of (width, height) of the points the staging cells are nearest to
+STAGING_POINTS: tuple[tuple[float, float], ...] = (
+    (0.5, 0.5),
+    (0.25, 0.25),
+    (0.75, 0.25),
+    (0.25, 0.75),
+    (0.75, 0.75),
+)
+_ACTIVE = int(PatientStatus.ACTIVE)
+_PENDING = int(PatientStatus.PENDING)
+
+
+def staging_cells(free: np.ndarray, points: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """``int64[K]`` flat cells: the free cell (``free``: ``bool[H, W]``) nearest in
+    Manhattan distance to each point (fractions of the map), ties to the lowest index."""
+    h, w = free.shape
+    ys, xs = np.nonzero(free)
+    flat = ys * w + xs
+    out = np.empty(len(points), np.int64)
+    for k, (fx, fy) in enumerate(points):
+        px, py = round(fx * (w - 1)), round(fy * (h - 1))
+        out[k] = flat[np.argmin(np.abs(xs - px) + np.abs(ys - py))]
+    return out
+
+
+class PositionActions:
+    """Serve a patient, hold, fly to a staging cell, or land (see the module docstring)."""
+
+    def __init__(
+        self,
+        num_patients: int,
+        low_battery: float,
+        points: tuple[tuple[float, float], ...] = STAGING_POINTS,
+    ) -> None:
+        """``low_battery``: ``b_low`` as a fraction of the capacity."""
+        self.m, self.k = num_patients, len(points)
+        self.n = self.m + self.k + 2
+        self.hold, self.land = self.m, self.m + self.k + 1
+        self.points = points
+        self.low_battery = low_battery
+        self.follower: BatchedFollower | None = None
+        self.returning = np.zeros((0, 0), dtype=bool)  # [B, N] forced home (failsafe)
+        self.anchor = np.zeros((0, 0), np.int64)  # [B, N] the cell a holding drone keeps
+        self.stages = np.zeros((0, 0), np.int64)  # [B, K] flat staging cells
+        self._stage_of: dict[int, np.ndarray] = {}  # per map (id of its GridGraph)
+
+    def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
+        b, n = env.num_envs, env.num_drones
+        if self.follower is None or self.returning.shape != (b, n) or worlds is None:
+            self.follower = BatchedFollower(extra=self.k + n)
+            self.returning = np.zeros((b, n), dtype=bool)
+            self.anchor = np.zeros((b, n), np.int64)
+            self.stages = np.zeros((b, self.k), np.int64)
+            worlds = np.arange(b)
+        w = np.asarray(worlds, np.int64).reshape(-1)
+        self.follower.forget(w)  # a reset world may have a new map
+        self.returning[w] = False
+        for e in w.tolist():
+            self.stages[e] = self._stages(env, e)
+        self.anchor[w] = self._here(env)[w]
+
+    def _stages(self, env: VecDroneDeliveryEnv, e: int) -> np.ndarray:
+        graph = env.graphs[e]
+        cells = self._stage_of.get(id(graph))
+        if cells is None:
+            if len(self._stage_of) > 64:
+                self._stage_of.clear()
+            r = env.cfg.view_radius
+            free = ~env.state.obstacles[e, r : r + env.cfg.height, r : r + env.cfg.width]
+            cells = self._stage_of[id(graph)] = staging_cells(free, self.points)
+        return cells
+
+    def sync(self, env: VecDroneDeliveryEnv) -> None:
+        """Bring the follower up to date (its extra slots: staging cells, hold cells)."""
+        if self.follower is None or self.returning.shape != env.state.landed.shape:
+            self.reset(env)
+        assert self.follower is not None
+        self.follower.extra_cells = np.concatenate([self.stages, self.anchor], axis=1)
+        self.follower.sync(env)
+
+    @staticmethod
+    def _here(env: VecDroneDeliveryEnv) -> np.ndarray:
+        pos = env.state.pos
+        return pos[..., 1] * env.cfg.width + pos[..., 0]
+
+    def legal(self, env: VecDroneDeliveryEnv) -> np.ndarray:
+        """``bool[B, N, A]`` legal choices, read from the world (what every drone's own
+        observation shows: the roster's timers and its own battery)."""
+        s = env.state
+        b, n = s.landed.shape
+        legal = np.ones((b, n, self.n), dtype=bool)
+        active = s.status == _ACTIVE
+        legal[..., : self.m] = active[:, None, :]
+        low = s.battery < self.low_battery * env.cfg.battery_capacity
+        legal[..., self.land] = ~active.any(axis=1)[:, None] | low
+        return legal
+
+    def to_moves(
+        self, choice: np.ndarray, env: VecDroneDeliveryEnv, decided: np.ndarray
+    ) -> np.ndarray:
+        """Moves ``int64[B, N]`` for choices ``int64[B, N]``; ``decided`` (``bool[B]``):
+        the worlds whose choices are new this step (a new hold keeps the current cell)."""
+        s = env.state
+        choice = np.asarray(choice, dtype=np.int64)
+        if (
+            choice.shape != s.landed.shape
+            or choice.min(initial=0) < 0
+            or choice.max(initial=0) >= self.n
+        ):
+            raise CedaError(
+                f"position choices must be int64{list(s.landed.shape)} in [0, {self.n - 1}], "
+                f"got shape {list(choice.shape)} and range "
+                f"[{choice.min(initial=0)}, {choice.max(initial=0)}]"
+            )
+        if self.follower is None or self.returning.shape != s.landed.shape:
+            self.reset(env)
+        assert self.follower is not None
+        f, b, n, m = self.follower, *choice.shape, self.m
+        here = self._here(env)
+        self.anchor = np.where(decided[:, None], here, self.anchor)  # held from the decision
+        self.sync(env)
+        airborne = ~s.landed
+        self.returning |= f.must_return(env, here, ~self.returning, SAFETY, MARGIN)
+        slot = np.minimum(choice, m - 1)
+        active = s.status[np.arange(b)[:, None], slot] == _ACTIVE
+        serve = (choice < m) & active & ~self.returning
+        pending = (s.status == _PENDING).any(axis=1)
+        land = self.returning | ((choice == self.land) & ~pending[:, None])
+        stage = (choice > m) & (choice < self.land) & ~land
+        # target slots of the follower: own zone i, patient N + j, stage N + M + k,
+        # own cell at the last decision N + M + K + i (a served patient or a refused land
+        # holds there too)
+        hold_slot = n + m + self.k + np.arange(n)[None, :]
+        target = np.where(serve, n + slot, np.where(stage, n + m + choice - m - 1, hold_slot))
+        target = np.where(land, np.arange(n)[None, :], target)
+        cell = f.slot_cells[np.arange(b)[:, None], target]
+        nbr = f.neighbours(here)
+        act = f.drive(here, target, cell, np.zeros_like(land), airborne, nbr)
+        # arrived at a stage or hold cell: keep it by stepping to a free neighbour and back
+        keep = ~serve & ~land & (here == cell) & airborne
+        if keep.any():
+            act = f.step_off(here, keep, act, nbr)
+        return f.separate(here, target, act, airborne, nbr)

@@ -1,0 +1,53 @@
+"""``ceda train-set``: the token-set CEDA over a distribution of worlds (issue 16)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from ceda.cli.common import fail
+from ceda.errors import CedaError
+
+
+def register(app: typer.Typer) -> None:
+    """Add `ceda train-set` to the `ceda` app."""
+    app.command("train-set")(train_set_cmd)
+
+
+def train_set_cmd(
+    out: Annotated[Path, typer.Option(help="Run folder (config, CSV logs, checkpoints).")],
+    rounds: Annotated[int, typer.Option(help="World draws, --num-envs episodes each.")] = 400,
+    minutes: Annotated[float, typer.Option(help="Stop after this much training (0: none).")] = 0.0,
+    num_envs: Annotated[int, typer.Option(help="Episodes played together per round.")] = 16,
+    seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --out.")] = False,
+    quiet: Annotated[bool, typer.Option(help="No per-round line.")] = False,
+) -> None:
+    """Train the token-set CEDA (any M and N, positioning choices) over a world distribution."""
+    import json
+
+    from ceda.agents.set_train import SetTrainConfig, train_set
+
+    try:
+        if resume:
+            if not (out / "checkpoint.pt").exists():
+                raise CedaError(f"cannot resume: {str(out / 'checkpoint.pt')!r} does not exist")
+            saved = json.loads((out / "config.json").read_text())
+            saved.pop("distribution", None)
+            saved.pop("reward", None)
+            cfg = SetTrainConfig(**saved)
+            cfg = dataclasses.replace(cfg, rounds=rounds, minutes=minutes)
+        else:
+            if (out / "checkpoint.pt").exists():
+                raise CedaError(f"{str(out)!r} already holds a run: pass --resume to continue it")
+            cfg = SetTrainConfig(rounds=rounds, minutes=minutes, num_envs=num_envs, seed=seed)
+        c = train_set(cfg, out, resume=resume, quiet=quiet)
+    except CedaError as exc:
+        fail(exc)
+    typer.echo(
+        f"{c.rounds_done} rounds, {c.episodes} episodes, {c.updates} updates, "
+        f"{c.wall_s:.0f} s; best validation score {c.best_score:.3f} at round {c.best_round}"
+    )
