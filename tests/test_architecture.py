@@ -60,6 +60,12 @@ UPWARD: dict[tuple[str, str], str] = {
     ("ceda.policies.resolve", "ceda.agents.policy"): (
         "a checkpoint path typed after --policy becomes the trained CedaPolicy"
     ),
+    ("ceda.policies.resolve", "ceda.agents.set_policy"): (
+        "a token-set checkpoint typed after --policy becomes the trained SetPolicy"
+    ),
+    ("ceda.policies.resolve", "ceda.agents.checkpoint"): (
+        "which kind of network a checkpoint path holds (DQN or token-set)"
+    ),
     ("ceda.policies.heuristics", "ceda.agents.actions"): (
         "random_targets: random choices in the learned policy's target action space"
     ),

@@ -165,6 +165,23 @@ def tokens(env: VecDroneDeliveryEnv, space: PositionActions, view: PartnerView) 
     stg[..., 3] = _clip(st_near / (w + h))
     stg[..., 4] = st_claim
 
+    part = _partner_tokens(env, space, pcell, plan, pchoice, pbattery)
+    return Tokens(me, pt, mask, stg, part, np.ones((b, n, max(n - 1, 0)), bool))
+
+
+def _partner_tokens(
+    env: VecDroneDeliveryEnv,
+    space: PositionActions,
+    pcell: np.ndarray,
+    plan: np.ndarray,
+    pchoice: np.ndarray,
+    pbattery: np.ndarray,
+) -> np.ndarray:
+    """``[B, N, N − 1, F_PARTNER]`` from what each drone knows of its partners (``[B, N,
+    N]`` in cyclic order, slot 0 the drone itself)."""
+    s, cfg = env.state, env.cfg
+    b, n = s.landed.shape
+    w, scale = cfg.width, float(max(cfg.width, cfg.height))
     part = np.zeros((b, n, max(n - 1, 0), F_PARTNER), np.float32)
     if n > 1:
         cx, cy = pcell[:, :, 1:] % w, pcell[:, :, 1:] // w
@@ -173,7 +190,7 @@ def tokens(env: VecDroneDeliveryEnv, space: PositionActions, view: PartnerView) 
         part[..., 2] = pbattery[:, :, 1:] / cfg.battery_capacity
         part[..., 3] = plan[:, :, 1:]
         c = pchoice[:, :, 1:]
-        part[..., 4] = c < m
-        part[..., 5] = (c >= m) & (c < space.land)
+        part[..., 4] = c < space.m
+        part[..., 5] = (c >= space.m) & (c < space.land)
         part[..., 6] = c == space.land
-    return Tokens(me, pt, mask, stg, part, np.ones((b, n, max(n - 1, 0)), bool))
+    return part

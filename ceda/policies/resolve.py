@@ -27,6 +27,13 @@ def shipped_checkpoint(name: str) -> Path:
     return path
 
 
+def is_set_checkpoint(path: Path) -> bool:
+    """Is ``path`` a token-set CEDA checkpoint (:mod:`ceda.agents.set_policy`)?"""
+    from ceda.agents.checkpoint import load_checkpoint
+
+    return load_checkpoint(path).get("kind") == "set"
+
+
 def is_checkpoint(spec: str) -> bool:
     return spec in SHIPPED or spec.endswith(".pt") or Path(spec).is_file()
 
@@ -57,6 +64,13 @@ def resolve_policy(
                 f"ablation group {g!r} is unknown: choose from {', '.join(ABLATION_GROUPS)}"
             )
     path = shipped_checkpoint(spec) if spec in SHIPPED else Path(spec)
+    if is_set_checkpoint(path):  # the token-set network fits any M and N
+        from ceda.agents.set_policy import SetPolicy
+
+        policy: Policy = SetPolicy.from_checkpoint(path, execution, ablate)  # type: ignore[arg-type]
+        if spec in SHIPPED:
+            policy.name = spec if execution == "centralized" else f"{spec}[{execution}]"
+        return policy
     policy = CedaPolicy.from_checkpoint(path, env_config, execution=execution, ablate=ablate)  # type: ignore[arg-type]
     if spec in SHIPPED:
         policy.name = spec if execution == "centralized" else f"{spec}[{execution}]"

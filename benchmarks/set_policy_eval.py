@@ -1,0 +1,177 @@
+"""The token-set CEDA against the planners: issue 16's targets, measured (model card).
+
+Jobs, in this order (each cached in ``--cache`` as it finishes, so a stopped run resumes):
+
+1. ``hard``: every hard-suite scenario, centralized and decentralized execution;
+2. ``paper``: the paper's six scenarios, centralized;
+3. ``held_out``: the generalization grid (``ceda.agents.worlds.HELD_OUT``: parameters no
+   training world used), the set policy and the online planners ``--planners``;
+4. ``ablation``: the hard suite with the triage or the timer features zeroed.
+
+Episode i of a job uses seed ``--seed + i`` (evaluation seeds 0–99 by default), the same
+episodes the committed baseline tables used (``docs/results/suite_hard.json``,
+``suite_paper.json``), so differences against them are paired per episode.
+
+    python benchmarks/set_policy_eval.py --policy runs/set_v1/best.pt --episodes 100 \
+        --workers 2 --out docs/results/set_policy_eval.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ceda.agents.worlds import HELD_OUT
+from ceda.config import (
+    HARD_SCENARIOS,
+    PAPER_SCENARIOS,
+    SCENARIOS,
+    EnvConfig,
+    from_dict,
+    write_text_atomic,
+)
+from ceda.experiments.stats import mean_ci, summarize
+
+KEYS = ("eta", "delivered", "unserved_w3", "landed_all", "drone_collisions")
+
+
+def world(scenario: str) -> EnvConfig:
+    if scenario in HELD_OUT:
+        base, fields = HELD_OUT[scenario]
+        return from_dict(EnvConfig, {**SCENARIOS[base], **fields})
+    return from_dict(EnvConfig, SCENARIOS[scenario])
+
+
+def run_job(job: dict[str, Any]) -> list[dict[str, Any]]:
+    import torch
+
+    from ceda.experiments.evaluate import run_episodes
+    from ceda.policies.resolve import resolve_policy
+
+    torch.set_num_threads(1)
+    cfg = world(job["scenario"])
+    policy = resolve_policy(job["policy"], cfg, job["execution"], tuple(job["ablate"]))
+    return run_episodes(policy, cfg, job["episodes"], seed=job["seed"], num_envs=25)
+
+
+def key(job: dict[str, Any]) -> str:
+    abl = "+".join(job["ablate"]) or "none"
+    name = Path(job["policy"]).stem if job["policy"].endswith(".pt") else job["policy"]
+    return f"{job['part']}__{job['scenario']}__{name}__{job['execution']}__{abl}"
+
+
+def jobs(policy: str, planners: list[str], episodes: int, seed: int) -> list[dict[str, Any]]:
+    out = []
+
+    def add(part, scenario, pol=policy, execution="centralized", ablate=()):
+        out.append(
+            dict(
+                part=part,
+                scenario=scenario,
+                policy=pol,
+                execution=execution,
+                ablate=list(ablate),
+                episodes=episodes,
+                seed=seed,
+            )
+        )
+
+    for s in HARD_SCENARIOS:
+        add("hard", s)
+        add("hard", s, execution="decentralized")
+    for s in PAPER_SCENARIOS:
+        add("paper", s)
+    for s in HELD_OUT:
+        add("held_out", s)
+        for p in planners:
+            add("held_out", s, pol=p)
+    for s in HARD_SCENARIOS:
+        for g in ("triage", "timers"):
+            add("ablation", s, ablate=(g,))
+    return out
+
+
+def paired(a: list[dict], b: list[dict]) -> dict[str, float]:
+    d = [x["eta"] - y["eta"] for x, y in zip(a, b, strict=True)]
+    return mean_ci(d)
+
+
+def best_online(suite: dict, scenario: str) -> tuple[str, list[dict]]:
+    online = {p: r for p, r in suite["results"][scenario].items() if p not in ("oracle",)}
+    name = max(online, key=lambda p: online[p]["summary"]["eta"]["mean"])
+    return name, online[name]["episodes"]
+
+
+def assemble(done: dict[str, list[dict]], todo: list[dict], planners: list[str]) -> dict:
+    hard = json.loads(Path("docs/results/suite_hard.json").read_text())
+    paper = json.loads(Path("docs/results/suite_paper.json").read_text())
+    table: dict[str, Any] = {}
+    for job in todo:
+        k = key(job)
+        if k not in done:
+            continue
+        recs = done[k]
+        row = {m: summarize(recs)[m] for m in KEYS}
+        suite = (
+            hard
+            if job["part"] in ("hard", "ablation")
+            else paper
+            if job["part"] == "paper"
+            else None
+        )
+        if suite is not None and len(recs) == suite["episodes"]:
+            name, ref = best_online(suite, job["scenario"])
+            row["best_online"] = name
+            row["best_online_eta"] = float(np.mean([r["eta"] for r in ref]))
+            row["minus_best_online"] = paired(recs, ref)
+        table[k] = row
+    return table
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--policy", required=True)
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--planners", default="naive_nnpw,smart_edf,smart_nnpw")
+    ap.add_argument("--parts", default="hard,paper,held_out,ablation")
+    ap.add_argument("--cache", default="/tmp/set_eval_cache")
+    ap.add_argument("--out", default="docs/results/set_policy_eval.json")
+    a = ap.parse_args()
+    planners = [p for p in a.planners.split(",") if p]
+    parts = set(a.parts.split(","))
+    todo = [j for j in jobs(a.policy, planners, a.episodes, a.seed) if j["part"] in parts]
+    cache = Path(a.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    done = {p.stem: json.loads(p.read_text()) for p in cache.glob("*.json")}
+    left = [j for j in todo if key(j) not in done]
+
+    def write() -> None:
+        result = {
+            "policy": a.policy,
+            "episodes": a.episodes,
+            "seed": a.seed,
+            "planners": planners,
+            "held_out": {k: v for k, v in HELD_OUT.items()},
+            "results": assemble(done, todo, planners),
+        }
+        write_text_atomic(Path(a.out), json.dumps(result, indent=1, default=str) + "\n")
+
+    with mp.get_context("spawn").Pool(a.workers) as pool:
+        for job, recs in zip(left, pool.imap(run_job, left), strict=True):
+            done[key(job)] = recs
+            write_text_atomic(cache / f"{key(job)}.json", json.dumps(recs))
+            write()
+            eta = np.mean([r["eta"] for r in recs if r["eta"] is not None])
+            print(f"{key(job)}: eta {eta:.3f}", flush=True)
+    write()
+
+
+if __name__ == "__main__":
+    main()
