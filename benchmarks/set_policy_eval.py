@@ -129,8 +129,78 @@ def assemble(done: dict[str, list[dict]], todo: list[dict], planners: list[str])
             row["best_online"] = name
             row["best_online_eta"] = float(np.mean([r["eta"] for r in ref]))
             row["minus_best_online"] = paired(recs, ref)
+        if job["part"] == "held_out" and job["policy"] not in planners:
+            ref = {p: done.get(key({**job, "policy": p})) for p in planners}
+            ref = {p: r for p, r in ref.items() if r is not None and len(r) == len(recs)}
+            if ref:
+                name = max(ref, key=lambda p: np.mean([r["eta"] for r in ref[p]]))
+                row["best_online"] = name
+                row["best_online_eta"] = float(np.mean([r["eta"] for r in ref[name]]))
+                row["minus_best_online"] = paired(recs, ref[name])
+                naive = ref.get("naive_nnpw")
+                if naive is not None:
+                    row["minus_naive_nnpw"] = paired(recs, naive)
         table[k] = row
     return table
+
+
+def markdown(result: dict) -> str:
+    """The tables of docs/ceda-set.md, from this script's JSON."""
+    res = result["results"]
+    name = Path(result["policy"]).stem
+
+    def get(part: str, s: str, ex: str = "centralized", abl: str = "none") -> dict | None:
+        return res.get(f"{part}__{s}__{name}__{ex}__{abl}")
+
+    def ci(x: dict) -> str:
+        return f"{x['mean']:.3f} ± {x['mean'] - x['ci95_low']:.3f}"
+
+    lines = [
+        "| scenario | η ceda-set (centralized) | η decentralized | best online | η best online "
+        "| ceda-set − best online (paired 95 % CI) | η no triage | η no timers |",
+        "|---|---:|---:|---|---:|---:|---:|---:|",
+    ]
+    for s in HARD_SCENARIOS:
+        c, d = get("hard", s), get("hard", s, "decentralized")
+        t, m = get("ablation", s, abl="triage"), get("ablation", s, abl="timers")
+        if c is None:
+            continue
+        lines.append(
+            f"| `{s}` | {ci(c['eta'])} | {ci(d['eta']) if d else '—'} "
+            f"| {c.get('best_online', '—')} "
+            f"| {c.get('best_online_eta', float('nan')):.3f} "
+            f"| {ci(c['minus_best_online']) if 'minus_best_online' in c else '—'} "
+            f"| {ci(t['eta']) if t else '—'} | {ci(m['eta']) if m else '—'} |"
+        )
+    lines += [
+        "",
+        "| scenario | η ceda-set | best heuristic | η best | ceda-set − best (paired) |",
+        "|---|---:|---|---:|---:|",
+    ]
+    for s in PAPER_SCENARIOS:
+        c = get("paper", s)
+        if c is not None and "minus_best_online" in c:
+            lines.append(
+                f"| `{s}` | {ci(c['eta'])} | {c['best_online']} | "
+                f"{c['best_online_eta']:.3f} | {ci(c['minus_best_online'])} |"
+            )
+    lines += [
+        "",
+        "| held-out point | what changed | η ceda-set | "
+        + " | ".join(f"η {p}" for p in result["planners"])
+        + " | ceda-set − best planner (paired) |",
+        "|---|---|---:|" + "---:|" * len(result["planners"]) + "---:|",
+    ]
+    for s, (base, fields) in HELD_OUT.items():
+        c = get("held_out", s)
+        if c is None:
+            continue
+        ps = [res.get(f"held_out__{s}__{p}__centralized__none") for p in result["planners"]]
+        cells = " | ".join(f"{x['eta']['mean']:.3f}" if x else "—" for x in ps)
+        what = f"{base}, " + ", ".join(f"{k} {v}" for k, v in fields.items())
+        diff = ci(c["minus_best_online"]) if "minus_best_online" in c else "—"
+        lines.append(f"| `{s}` | {what} | {ci(c['eta'])} | {cells} | {diff} |")
+    return "\n".join(lines) + "\n"
 
 
 def main() -> None:
@@ -141,12 +211,19 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--planners", default="naive_nnpw,smart_edf,smart_nnpw")
     ap.add_argument("--parts", default="hard,paper,held_out,ablation")
+    ap.add_argument("--planners-only", action="store_true", help="only the planners' jobs")
     ap.add_argument("--cache", default="/tmp/set_eval_cache")
+    ap.add_argument("--tables", help="write the markdown tables here (from --out) and stop")
     ap.add_argument("--out", default="docs/results/set_policy_eval.json")
     a = ap.parse_args()
+    if a.tables:
+        write_text_atomic(Path(a.tables), markdown(json.loads(Path(a.out).read_text())))
+        return
     planners = [p for p in a.planners.split(",") if p]
     parts = set(a.parts.split(","))
     todo = [j for j in jobs(a.policy, planners, a.episodes, a.seed) if j["part"] in parts]
+    if a.planners_only:
+        todo = [j for j in todo if j["policy"] != a.policy]
     cache = Path(a.cache)
     cache.mkdir(parents=True, exist_ok=True)
     done = {p.stem: json.loads(p.read_text()) for p in cache.glob("*.json")}
