@@ -221,6 +221,15 @@ def test_train_set_runs_logs_checkpoints_and_resumes(tmp_path):
         assert len(rows) == 4 and {int(r["round"]) for r in rows} == {1, 2}
         policy = SetPolicy.from_checkpoint(tmp_path / "run" / "best.pt")
         assert policy.net.d == 16
+        # --policy PATH takes it for any world, in both execution modes
+        from ceda.policies.resolve import resolve_policy
+
+        other = resolve_policy(
+            str(tmp_path / "run" / "best.pt"), small(num_drones=3), "decentralized"
+        )
+        assert isinstance(other, SetPolicy) and other.execution == "decentralized"
+        recs = run_episodes(other, small(num_drones=3), 1, seed=0, num_envs=1)
+        assert recs[0]["drone_collisions"] == 0
         json.loads((tmp_path / "run" / "config.json").read_text())
         c2 = train_set(
             cfg.__class__(**{**cfg.__dict__, "rounds": 3}), tmp_path / "run", resume=True
