@@ -54,3 +54,22 @@ def test_the_shipped_network_beats_random_choices_through_the_same_executor():
 def test_a_world_the_shipped_policy_does_not_fit_is_refused_by_name():
     with pytest.raises(CedaError, match="num_patients: checkpoint has 8, config needs 5"):
         resolve_policy("ceda", EnvConfig.scenario("baseline", num_patients=5))
+
+
+def test_the_shipped_set_policy_loads_and_plays_any_fleet():
+    path = shipped_checkpoint("ceda-set")
+    assert path.stat().st_size < 5 * 2**20
+    assert load_checkpoint(path)["kind"] == "set"
+    for scenario in ("baseline", "wide_area"):  # N = 2, M = 8 and N = 6, M = 24
+        policy = resolve_policy("ceda-set", EnvConfig.scenario(scenario), "decentralized")
+        assert policy.name == "ceda-set[decentralized]"
+
+
+def test_the_shipped_set_policy_beats_the_schedulers_where_positioning_matters():
+    # golden_hour on validation seeds 100000-100007 (never reported): measured when shipped,
+    # ceda-set above smart_nnpw (docs/ceda-set.md reports 0.878 vs 0.793 on seeds 0-99)
+    cfg = EnvConfig.scenario("golden_hour")
+    ours = summarize(run_episodes(resolve_policy("ceda-set", cfg), cfg, 8, seed=100_000))
+    theirs = summarize(run_episodes(resolve_policy("smart_nnpw", cfg), cfg, 8, seed=100_000))
+    assert ours["eta"]["mean"] >= theirs["eta"]["mean"]
+    assert ours["drone_collisions"]["mean"] == 0

@@ -263,7 +263,19 @@ def train_set(cfg: SetTrainConfig, out: str | Path, resume: bool = False, quiet:
             done = max(done, wall() / (60 * cfg.minutes))
         return min(done, 1.0)
 
-    while c.rounds_done < cfg.rounds and not (cfg.minutes and wall() >= 60 * cfg.minutes):
+    def budget_left() -> bool:
+        return c.rounds_done < cfg.rounds and not (cfg.minutes and wall() >= 60 * cfg.minutes)
+
+    def save() -> None:  # evaluate, then checkpoint (also where the wall-time budget ends)
+        _evaluate(cfg, net, c, log, out, wall())
+        c.wall_s = wall()
+        payload = set_payload(net, {"target": target.state_dict()})
+        payload |= {"optimizer": opt.state_dict(), "counters": asdict(c)}
+        payload |= {"rng": json.dumps(rng.bit_generator.state), "config": asdict(cfg)}
+        payload["decide_every"] = cfg.decide_every
+        save_checkpoint(out / "checkpoint.pt", payload)
+
+    while budget_left():
         frac = min(progress() / cfg.eps_fraction, 1.0)
         eps = cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
         world = cfg.distribution.sample(rng, cfg.reward)
@@ -272,18 +284,13 @@ def train_set(cfg: SetTrainConfig, out: str | Path, resume: bool = False, quiet:
         c.rounds_done += 1
         for rec in loss["records"]:
             log.episode(c, world, rec, eps, loss["loss"], wall())
-        if c.rounds_done % cfg.eval_every == 0 or c.rounds_done == cfg.rounds:
-            _evaluate(cfg, net, c, log, out, wall())
-            c.wall_s = wall()
-            payload = set_payload(net, {"target": target.state_dict()})
-            payload |= {"optimizer": opt.state_dict(), "counters": asdict(c)}
-            payload |= {"rng": json.dumps(rng.bit_generator.state), "config": asdict(cfg)}
-            payload["decide_every"] = cfg.decide_every
-            save_checkpoint(out / "checkpoint.pt", payload)
+        if c.rounds_done % cfg.eval_every == 0 or not budget_left():
+            save()
         if not quiet:
             print(
                 f"round {c.rounds_done} eps {eps:.2f} rows {c.rows} updates {c.updates} "
-                f"loss {loss['loss']:.3f} eta {np.mean([r['eta'] for r in loss['records']]):.3f}"
+                f"loss {loss['loss']:.3f} eta {np.mean([r['eta'] for r in loss['records']]):.3f}",
+                flush=True,
             )
     log.close()
     c.wall_s = wall()

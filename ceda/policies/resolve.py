@@ -11,7 +11,11 @@ from ceda.errors import CedaError
 from ceda.policies.base import Policy, make_policy
 
 # trained policies that ship with the package (docs/model-card.md)
-SHIPPED = {"ceda": Path(__file__).with_name("shipped") / "ceda.pt"}
+SHIPPED = {
+    "ceda": Path(__file__).with_name("shipped") / "ceda.pt",
+    # the token-set network for any M and N (docs/ceda-set.md)
+    "ceda-set": Path(__file__).with_name("shipped") / "ceda_set.pt",
+}
 
 
 def shipped_checkpoint(name: str) -> Path:
