@@ -123,17 +123,7 @@ class TargetActions:
 
     def to_moves(self, choice: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
         s, w = env.state, env.cfg.width
-        choice = np.asarray(choice, dtype=np.int64)
-        if (
-            choice.shape != s.landed.shape
-            or choice.min(initial=0) < 0
-            or choice.max(initial=0) >= self.n
-        ):
-            raise CedaError(
-                f"target choices must be int64{list(s.landed.shape)} in [0, {self.n - 1}], "
-                f"got shape {list(choice.shape)} and range "
-                f"[{choice.min(initial=0)}, {choice.max(initial=0)}]"
-            )
+        choice = checked_choices("target", choice, s.landed.shape, self.n)
         if self._returning.shape != s.landed.shape:
             self.reset(env)
         b, n = choice.shape
@@ -163,6 +153,18 @@ class TargetActions:
         # fail; a drone breaking it takes its cheapest other move, or stays put (LAND
         # away from its zone: an invalid landing, never a collision)
         return f.separate(here, target, act, airborne, nbr)
+
+
+def checked_choices(kind: str, choice: np.ndarray, shape: tuple[int, ...], n: int) -> np.ndarray:
+    """``choice`` as ``int64[shape]`` in ``[0, n)``, or a CedaError naming what it got."""
+    choice = np.asarray(choice, dtype=np.int64)
+    lo, hi = choice.min(initial=0), choice.max(initial=0)
+    if choice.shape != shape or lo < 0 or hi >= n:
+        raise CedaError(
+            f"{kind} choices must be int64{list(shape)} in [0, {n - 1}], "
+            f"got shape {list(choice.shape)} and range [{lo}, {hi}]"
+        )
+    return choice
 
 
 def make_action_space(

@@ -21,8 +21,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ceda.agents.actions import checked_choices
 from ceda.env.types import PatientStatus
-from ceda.errors import CedaError
 from ceda.policies.follower import BatchedFollower
 from ceda.policies.schedulers import MARGIN, SAFETY
 
@@ -132,17 +132,7 @@ class PositionActions:
         """Moves ``int64[B, N]`` for choices ``int64[B, N]``; ``decided`` (``bool[B]``):
         the worlds whose choices are new this step (a new hold keeps the current cell)."""
         s = env.state
-        choice = np.asarray(choice, dtype=np.int64)
-        if (
-            choice.shape != s.landed.shape
-            or choice.min(initial=0) < 0
-            or choice.max(initial=0) >= self.n
-        ):
-            raise CedaError(
-                f"position choices must be int64{list(s.landed.shape)} in [0, {self.n - 1}], "
-                f"got shape {list(choice.shape)} and range "
-                f"[{choice.min(initial=0)}, {choice.max(initial=0)}]"
-            )
+        choice = checked_choices("position", choice, s.landed.shape, self.n)
         if self.follower is None or self.returning.shape != s.landed.shape:
             self.reset(env)
         assert self.follower is not None
