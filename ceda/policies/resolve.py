@@ -1,5 +1,5 @@
-"""Turn what a user types after ``--policy`` into a policy: a registered name, the
-shipped CEDA policy (``ceda``), or a checkpoint path (``runs/NAME/best.pt``)."""
+"""Turn what a user types after ``--policy`` into a policy: a registered name, a shipped
+CEDA policy (``ceda``, ``ceda-targets``), or a checkpoint path (``runs/NAME/best.pt``)."""
 
 from __future__ import annotations
 
@@ -12,14 +12,16 @@ from ceda.policies.base import Policy, make_policy
 
 # trained policies that ship with the package (docs/model-card.md)
 SHIPPED = {
+    # the token-set network for any M and N, with positioning (docs/ceda-set.md)
     "ceda": Path(__file__).with_name("shipped") / "ceda.pt",
-    # the token-set network for any M and N (docs/ceda-set.md)
-    "ceda-set": Path(__file__).with_name("shipped") / "ceda_set.pt",
+    # the earlier fixed-slot network on target choices, N = 2 and M = 8 only
+    # (docs/model-card.md, "ceda-targets")
+    "ceda-targets": Path(__file__).with_name("shipped") / "ceda_targets.pt",
 }
 
 
 def shipped_checkpoint(name: str) -> Path:
-    """The checkpoint file of a shipped policy (``ceda``)."""
+    """The checkpoint file of a shipped policy (``ceda``, ``ceda-targets``)."""
     if name not in SHIPPED:
         raise CedaError(f"{name!r} is not a shipped policy: choose one of {', '.join(SHIPPED)}")
     path = SHIPPED[name]
