@@ -15,13 +15,15 @@ follower's next cells along the chosen target's path are predicted after it
 
 from __future__ import annotations
 
+import sys
+from collections import deque
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ceda.env.types import NUM_ACTIONS, PatientStatus
 from ceda.flight.conditions import DelayQueue
-from ceda.flight.plan import PathPredictor
+from ceda.flight.plan import PathPredictor, Plan, position_plan
 from ceda.policies.base import Policy
 
 if TYPE_CHECKING:
@@ -30,18 +32,35 @@ if TYPE_CHECKING:
 _LAND = NUM_ACTIONS - 1
 
 
+def _kind(policy: Policy) -> str:
+    """``set`` (token-set CEDA), ``targets`` (a two-level policy on target choices) or
+    ``moves`` (primitive moves), from the policy's interface."""
+    module = sys.modules.get("ceda.agents.set_policy")  # not imported: not a SetPolicy
+    if module is not None and isinstance(policy, module.SetPolicy):
+        return "set"
+    if hasattr(policy, "decide") and hasattr(policy, "execute"):
+        return "targets"
+    return "moves"
+
+
 class Pilot:
-    """Decisions -> delay queue -> the world's pending moves (``None`` while it fills)."""
+    """Decisions -> delay queue -> the world's pending moves (``None`` while it fills).
+
+    Three kinds of policy: the token-set CEDA (:class:`~ceda.agents.set_policy.SetPolicy`,
+    ``decide(env) -> (choice, decided, ...)``, ``execute(choice, decided, env)``: serve,
+    hold, stage, land), a two-level policy on target choices (``decide(obs, env)``,
+    ``execute(choice, env)``), and any other policy (``act(obs, env)``: moves). The first
+    two delay their *decision*; the follower turns it into a move when it is applied, from
+    where the drone is then (an onboard follower). The others' moves are delayed as they
+    are."""
 
     def __init__(self, policy: Policy, n: int, delay: int, horizon: int) -> None:
-        # a two-level policy (CEDA on target choices) delays its decision, and its path
-        # follower turns the decision into a move when it is applied, from where the drone
-        # is then (an onboard follower); any other policy's moves are delayed as they are
-        self.two_level = hasattr(policy, "decide") and hasattr(policy, "execute")
-        self._decide = policy.decide if self.two_level else policy.act  # type: ignore[attr-defined]
-        self._execute = policy.execute if self.two_level else (lambda a, env: a)  # type: ignore[attr-defined]
+        self.policy = policy
+        self.kind = _kind(policy)
+        self.two_level = self.kind != "moves"
         self.n = n
         self.queue = DelayQueue(delay)
+        self._decided: deque[np.ndarray] = deque()  # SetPolicy: which decisions were new
         self.predictor = PathPredictor(horizon)
         self.chosen = np.full(n, -1, np.int64)  # the decision of the pending step
         self.due: np.ndarray | None = None  # the decision it applies ([1, N])
@@ -54,11 +73,29 @@ class Pilot:
 
     def prepare(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> None:
         """Decide on the current observation; the moves are set once the queue is full."""
-        action = np.asarray(self._decide(obs, env), dtype=np.int64).reshape(1, self.n)
+        pol: Any = self.policy
+        decided = np.ones(1, dtype=bool)
+        if self.kind == "set":
+            choice, decided, _, _ = pol.decide(env)
+        elif self.kind == "targets":
+            choice = pol.decide(obs, env)
+        else:
+            choice = pol.act(obs, env)
+        action = np.asarray(choice, dtype=np.int64).reshape(1, self.n)
         self.chosen = action[0].copy()
         self.fresh = True
         self.due = self.queue.push(action)
-        self.moves = None if self.due is None else np.asarray(self._execute(self.due, env))
+        self._decided.append(np.array(decided, dtype=bool).reshape(1))
+        if self.due is None:
+            self.moves = None
+            return
+        due_decided = self._decided.popleft()
+        if self.kind == "set":
+            self.moves = np.asarray(pol.execute(self.due, due_decided, env))
+        elif self.kind == "targets":
+            self.moves = np.asarray(pol.execute(self.due, env))
+        else:
+            self.moves = self.due
 
     def consume(self) -> np.ndarray:
         """The moves for the world's step; the next step needs a new :meth:`prepare`."""
@@ -93,9 +130,10 @@ class Pilot:
         vehicle is led at the rate the world is likely to move it, and a failed move pulls
         its reference back by less than a cell."""
         nxt = self.next_cells(env)
-        decision: Any = self.due[0] if self.due is not None else self.chosen
         h = self.predictor.horizon
-        path = self.predictor.predict(env, decision, self.two_level, start=nxt, moves=self.moves)
+        path = self.predictor.predict(
+            env, self.decision, self.two_level, start=nxt, moves=self.moves, plan=self.plan(env)
+        )
         here = env.state.pos[0][:, None, :]
         full = np.concatenate([here, path], axis=1).astype(np.float64)  # [N, H + 2, 2]
         if not hedge:
@@ -125,8 +163,9 @@ class Pilot:
         out = [j for j in range(1, ahead.shape[1] + 1) if (t + j) % cfg.hazard_refresh == 0]
         if not self.two_level:
             return out
-        decision = np.asarray(self.due[0] if self.due is not None else self.chosen)
-        target = self.predictor.targets(env, decision, self.moves)
+        decision = self.decision
+        plan = self.plan(env)
+        target = plan.target if plan is not None else None
         if target is None:
             return out
         m = cfg.num_patients
@@ -140,6 +179,20 @@ class Pilot:
             if hit.size and target[i] == int(cell[1]) * w + int(cell[0]):
                 out.append(int(hit[0]) + 1)
         return sorted(set(out))
+
+    @property
+    def decision(self) -> np.ndarray:
+        """``int64[N]``: the decision the pending moves apply (the latest before that)."""
+        return np.asarray(self.due[0] if self.due is not None else self.chosen, np.int64)
+
+    def plan(self, env: VecDroneDeliveryEnv) -> Plan | None:
+        """Where the follower flies every drone under :attr:`decision` (None: moves)."""
+        if self.kind == "set":
+            space = getattr(self.policy, "space", None)
+            return None if space is None else position_plan(env, self.decision, space)
+        if self.kind == "targets":
+            return self.predictor.target_plan(env, self.decision, self.moves)
+        return None
 
     @staticmethod
     def _success(env: VecDroneDeliveryEnv) -> np.ndarray:

@@ -16,6 +16,7 @@ patient is active; ``M`` waits near the own landing zone; ``M + 1`` goes home to
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -25,6 +26,50 @@ from ceda.planning.hazard import CostField, step_field
 
 if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
+
+
+@dataclass
+class Plan:
+    """Where the follower flies each drone: its flat target cell (-1: nothing to predict),
+    whether it waits (breadth first to the target, then off it and back: the zone rule of
+    target choices), and whether it keeps the target once there (the cost-aware path to
+    it, then off it and back: a held or staging cell of position choices)."""
+
+    target: np.ndarray  # int64[N]
+    waiting: np.ndarray  # bool[N]
+    keep: np.ndarray  # bool[N]
+
+
+def position_plan(env: VecDroneDeliveryEnv, decision: Any, space: Any) -> Plan | None:
+    """The plan of token-set choices (:class:`~ceda.agents.positions.PositionActions`
+    ``space``, read after it turned the decision into moves): serve patient ``j`` while it
+    is active, hold the cell held since the decision, fly to staging cell ``k`` and keep it,
+    land (held while patients are still to come), and the failsafe's return home."""
+    s, n = env.state, env.num_drones
+    d = np.asarray(decision, dtype=np.int64).reshape(-1)
+    m, k = space.m, space.k
+    if d.shape[0] != n or d.min(initial=0) < 0 or d.max(initial=0) >= space.n:
+        return None
+    if space.anchor.shape != (1, n) or space.stages.shape[0] != 1:
+        return None
+    w = env.cfg.width
+    zones = env.zones[:, 1] * w + env.zones[:, 0]
+    slot = np.minimum(d, m - 1)
+    returning = space.returning[0].astype(bool)
+    serve = (d < m) & (s.status[0, slot] == PatientStatus.ACTIVE) & ~returning
+    pending = bool((s.status[0] == PatientStatus.PENDING).any())
+    land = returning | ((d == space.land) & (not pending))
+    stage = (d > m) & (d < space.land) & ~land
+    patient = s.roster.cell[0, slot]
+    stage_cell = space.stages[0, np.clip(d - m - 1, 0, k - 1)]
+    target = np.where(
+        serve,
+        patient[:, 1] * w + patient[:, 0],
+        np.where(stage, stage_cell, space.anchor[0]),
+    )
+    target = np.where(land, zones, target).astype(np.int64)
+    target = np.where(s.landed[0], -1, target)
+    return Plan(target, np.zeros(n, dtype=bool), ~serve & ~land)
 
 
 class PathPredictor:
@@ -71,6 +116,16 @@ class PathPredictor:
             else:  # home to land, the battery failsafe's return, or waiting by the zone
                 out[i] = zones[i]
         return out
+
+    def target_plan(
+        self, env: VecDroneDeliveryEnv, decision: Any, moves: np.ndarray | None = None
+    ) -> Plan | None:
+        """The plan of target choices (:meth:`targets`, :meth:`_waiting`)."""
+        target = self.targets(env, decision, moves)
+        if target is None:
+            return None
+        waiting = self._waiting(env, decision, moves) & (target >= 0)
+        return Plan(target, waiting, np.zeros_like(waiting))
 
     def returning(
         self, env: VecDroneDeliveryEnv, decision: np.ndarray, moves: np.ndarray | None
@@ -130,25 +185,27 @@ class PathPredictor:
         two_level: bool,
         start: np.ndarray | None = None,
         moves: np.ndarray | None = None,
+        plan: Plan | None = None,
     ) -> np.ndarray:
         """``int64[N, horizon + 1, 2]`` cells ``(x, y)``: where each drone is now (or
         ``start``, e.g. the cells the world's pending move takes the drones to), then the
         cells ahead (repeating the last one where the path ends or is unknown). A drone
         that waits on its zone alternates between the zone and the cell it steps off to,
-        as the executor flies it."""
+        as the executor flies it. ``plan``: the follower's targets when the decisions are
+        not target choices (:func:`position_plan`)."""
         s, cfg = env.state, env.cfg
         n, w = env.num_drones, cfg.width
         here = s.pos[0, :, 1] * w + s.pos[0, :, 0]
         if start is not None:
             here = start[:, 1] * w + start[:, 0]
         cells = np.repeat(here[:, None], self.horizon + 1, axis=1)
-        target = self.targets(env, decision, moves) if two_level else None
-        if target is not None and (target >= 0).any():
-            waiting = self._waiting(env, decision, moves) & (target >= 0)
+        if plan is None and two_level:
+            plan = self.target_plan(env, decision, moves)
+        if plan is not None and (plan.target >= 0).any():
             airborne = ~s.landed[0]
             cur = here.copy()
             for k in range(1, self.horizon + 1):
-                cur = self._step(env, cur, target, waiting, airborne)
+                cur = self._step(env, cur, plan, airborne)
                 cells[:, k] = cur
         out = np.stack([cells % w, cells // w], axis=-1)
         return out.reshape(n, self.horizon + 1, 2)
@@ -157,15 +214,17 @@ class PathPredictor:
         self,
         env: VecDroneDeliveryEnv,
         cur: np.ndarray,
-        target: np.ndarray,
-        waiting: np.ndarray,
+        plan: Plan,
         airborne: np.ndarray,
     ) -> np.ndarray:
         """One world step of every drone as the executor flies it: the cheapest move
         towards the target (waiting: the breadth-first way to the zone, then off it onto
-        the first free neighbour and back), then the separation rule: no drone moves into
-        another airborne drone's cell, nor into a cell an earlier drone moves into; it
-        takes its cheapest other move, or stays."""
+        the first free neighbour and back; keeping: the cheapest way, then off and back),
+        then the separation rule: no drone moves into another airborne drone's cell, nor
+        into a cell an earlier drone moves into; it takes its cheapest other move, or
+        stays."""
+        target, waiting = plan.target, plan.waiting
+        waiting_at = waiting | plan.keep
         graph = env.graphs[0]
         nbr, size = graph.neighbors, graph.size
         field = self._costs(env)
@@ -182,7 +241,7 @@ class PathPredictor:
             others = [j for j in range(len(cur)) if j != i and airborne[j]]
             banned = {int(cur[j]) for j in others} | {int(nxt[j]) for j in others if j < i}
             options = nbr[cur[i]]
-            if waiting[i] and cur[i] == target[i]:  # step off the zone onto a free cell
+            if waiting_at[i] and cur[i] == target[i]:  # step off onto a free cell
                 free = [int(c) for c in options if c < size and int(c) not in banned]
                 nxt[i] = free[0] if free else cur[i]
             elif waiting[i]:  # back to the zone, breadth first (the executor's hover rule)
