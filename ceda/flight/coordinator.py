@@ -47,6 +47,7 @@ import asyncio
 import contextlib
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -56,6 +57,7 @@ import numpy as np
 from ceda.config import EnvConfig
 from ceda.env.core import VecDroneDeliveryEnv
 from ceda.env.metrics import episode_record
+from ceda.env.types import WorldState
 from ceda.errors import CedaError
 from ceda.flight.backends import FlightBackend, FlightError, Telemetry
 from ceda.flight.conditions import Condition
@@ -115,6 +117,10 @@ class FlightConfig:
     accel_ff_gain: float = 1.2
     stream_hz: float = 20.0  # "path" setpoints per second (MAVSDK's own re-send rate)
     horizon_steps: int = 10  # cells ahead the reference and the pace look at
+    # the world runs this many steps ahead of the step the vehicles execute (docs/flight.md,
+    # "Lookahead"): the vehicles are led along the world's exact next cells; the price is a
+    # reaction delay of as many steps to events from outside the simulated world
+    lookahead_steps: int = 0
     # the vehicles' dynamics the pace plans with: the calibrated PX4 SIH quad (docs/flight.md)
     vehicle_accel_m_s2: float = MultirotorParams().max_accel_xy
     vehicle_drag_per_s: float = MultirotorParams().drag_per_s
@@ -200,6 +206,9 @@ class FlightConfig:
                 continue
             if isinstance(v, bool) or not isinstance(v, int) or v < least:
                 raise CedaError(f"{name} = {v!r} must be an integer >= {least}")
+        la = self.lookahead_steps
+        if isinstance(la, bool) or not isinstance(la, int) or not 0 <= la <= 50:
+            raise CedaError(f"lookahead_steps = {la!r} must be an integer in [0, 50] (world steps)")
 
     @property
     def grid(self) -> GridFrame:
@@ -239,11 +248,13 @@ class EpisodeLog:
     actual: list[np.ndarray] = field(default_factory=list)  # [N, 3] n, e, height
     error: list[np.ndarray] = field(default_factory=list)  # [N] metres, NaN if untracked
     cells: list[np.ndarray] = field(default_factory=list)  # [N, 2] intended cells (x, y)
-    # [N] the policy's action (a two-level policy's decision), and the one applied this
-    # tick (-1: hover while the delay queue fills)
+    # [N] the policy's action (a two-level policy's decision) made for the world step the
+    # vehicles execute this tick (or, while the delay queue fills, made this tick), and the
+    # one that step applied (-1: no step executed: held, or hover while the queue fills)
     chosen: list[np.ndarray] = field(default_factory=list)
     applied: list[np.ndarray] = field(default_factory=list)
-    env_step: list[int] = field(default_factory=list)  # world step after the tick
+    env_step: list[int] = field(default_factory=list)  # world step executed after the tick
+    ahead_steps: list[int] = field(default_factory=list)  # world steps taken beyond it
     # "path" setpoints: where each vehicle is led at the tick's end ([N, 2] n, e), and the
     # progress there relative to the world's step (s - K, in world steps)
     reference: list[np.ndarray] = field(default_factory=list)
@@ -329,7 +340,23 @@ class EpisodeLog:
             "env_step": np.asarray(self.env_step, dtype=np.int64),
             "reference": np.stack(self.reference) if self.reference else np.zeros((0, n, 2)),
             "progress": np.asarray(self.progress, dtype=np.float64),
+            "ahead_steps": np.asarray(self.ahead_steps, dtype=np.int64),
         }
+
+
+@dataclass
+class _Frame:
+    """One world step taken, waiting for the vehicles to execute it (the lookahead)."""
+
+    t: int  # the world's step count after it
+    cells: np.ndarray  # [N, 2] where it put every drone
+    landed: np.ndarray  # [N]
+    chosen: np.ndarray  # [N] the decision made for it (the pilot's)
+    applied: np.ndarray  # [N] the decision it applied
+    done: bool
+    record: dict[str, Any] | None  # the world's SPEC §5 record where its episode ended
+    wind: np.ndarray | None  # the wind cells where the hazards moved at this step
+    state: WorldState  # the world after it: an abort scores the executed step's world
 
 
 @dataclass
@@ -348,6 +375,9 @@ class _Loop:
     why: str = "lag"  # why the world is held at this tick
     pace_cap: float | None = None  # the shared pace's cap this tick (a vehicle lags)
     caution: list[int] = field(default_factory=list)  # world steps the policy may re-decide
+    frames: deque[_Frame] = field(default_factory=deque)  # taken, not executed yet
+    front_done: bool = False  # the world's episode has ended (maybe not executed yet)
+    executed: int = 0  # world steps the vehicles have executed
 
     def __post_init__(self) -> None:
         s = self.env.state
@@ -389,6 +419,7 @@ class Coordinator:
         self._down: set[int] = set()  # vehicles seen on the ground and disarmed
         self._disarm_sent: set[int] = set()
         self._background: set[asyncio.Future[None]] = set()
+        self._executed: WorldState | None = None  # the world at the executed step
 
     # ------------------------------------------------------------------ helpers
 
@@ -445,6 +476,7 @@ class Coordinator:
         self._down = set()
         wall0 = time.perf_counter()
         env = VecDroneDeliveryEnv(1, self.env_config, seed=[seed], autoreset=False)
+        self._executed = env.state.take(np.array([0]))
         self.policy.reset(env)
         await self.backend.prepare_episode(seed)
         self.backend.set_wind_cells(self._wind_cells(env))  # the world's wind from the start
@@ -454,7 +486,7 @@ class Coordinator:
             await self._takeoff_all()
             await self._reposition(env.state.pos[0].copy())
             await self._closed_loop(env)
-            await self._finish(env)
+            await self._finish()
         except TelemetryLost as exc:
             self._abort(f"failsafe: {exc}", "telemetry_lost", drone=exc.drone, age_s=exc.age)
             await self._hold_then_land()
@@ -468,8 +500,10 @@ class Coordinator:
             await self._land_all()
         finally:
             if log.record is None:
-                # the world's episode did not end: score it as it stands (roster rule)
-                log.record = episode_record(self.env_config, env.state, 0)
+                # the executed episode did not end: score the world at the step the vehicles
+                # executed last, not the lookahead's (roster rule)
+                assert self._executed is not None
+                log.record = episode_record(self.env_config, self._executed, 0)
             log.vehicles_down = [self._down_now(i) for i in range(self.n)]
             log.wall_s = time.perf_counter() - wall0
             log.flight_s = self.backend.now() - t0
@@ -592,19 +626,22 @@ class Coordinator:
             self._disarm_landed(tels)
             if loop.done or tick >= cap:
                 break
-            # ---- the world: its next moves, then whether it takes them now
-            if not pilot.ready:
-                pilot.prepare(loop.obs, env)
+            # ---- the world: its next moves (and the lookahead's steps), then whether the
+            # vehicles execute the next step now
+            filling = False
+            if not pilot.ready and not loop.front_done:
+                pilot.prepare(loop.obs, env)  # the first tick, and while the delay queue fills
+                filling = not pilot.ready
+                self._top_up(loop, pilot)
                 self._lead(loop, pilot, env)
-            loop.ready, loop.why = pilot.ready, "lag"
-            go = pilot.ready and self._may_step(loop, pilot, tels)
-            chosen = pilot.chosen.copy() if pilot.fresh else np.full(self.n, -1, np.int64)
-            pilot.fresh = False
+            loop.ready, loop.why = bool(loop.frames) or pilot.ready, "lag"
+            go = loop.ready and self._may_step(loop, pilot, tels)
+            chosen = pilot.chosen.copy() if filling else np.full(self.n, -1, np.int64)
             applied = np.full(self.n, -1, np.int64)
             if go:
-                applied = pilot.due[0].copy() if pilot.due is not None else applied
-                await self._step_world(loop, pilot)
-            elif pilot.ready:
+                frame = await self._execute_step(loop, pilot)
+                chosen, applied = frame.chosen, frame.applied
+            elif loop.ready:
                 log.wait_ticks += 1
                 log.held_why[loop.why] = log.held_why.get(loop.why, 0) + 1
             # ---- the vehicles, until the tick's end
@@ -615,7 +652,8 @@ class Coordinator:
             log.cells.append(loop.cells.copy())
             log.chosen.append(chosen)
             log.applied.append(applied)
-            log.env_step.append(int(env.state.t[0]))
+            log.env_step.append(loop.executed)
+            log.ahead_steps.append(len(loop.frames))
             if loop.pacer is not None:
                 log.reference.append(loop.pacer.positions(loop.pacer.s))
                 log.progress.append(loop.pacer.s - loop.pacer.k)
@@ -623,7 +661,9 @@ class Coordinator:
             if b.now() > deadline:
                 log.overruns += 1
             await b.sleep_until(deadline)
-        self._event("loop_end", ticks=tick, env_steps=int(env.state.t[0]), done=loop.done)
+        self._event(
+            "loop_end", ticks=tick, env_steps=loop.executed, ahead=len(loop.frames), done=loop.done
+        )
 
     def _make_pacer(self, env: VecDroneDeliveryEnv) -> Pacer | None:
         cfg = self.cfg
@@ -643,13 +683,25 @@ class Coordinator:
         return pacer
 
     def _lead(self, loop: _Loop, pilot: Pilot, env: VecDroneDeliveryEnv) -> None:
-        """The cells ahead of every drone, for the reference along its path."""
+        """The cells ahead of every drone, for the reference along its path: the world's
+        own next cells where it has taken those steps (the lookahead), then the cells the
+        pilot predicts beyond them (none past the end of the world's episode)."""
         if loop.pacer is None:
             return
-        loop.pacer.set_ahead(self.grid.cell_to_ne(pilot.ahead(env)))
-        if self.cfg.caution_speed_m_s > 0:
+        h, known = self.cfg.horizon_steps, [f.cells for f in loop.frames]
+        parts = [np.stack(known, axis=1).astype(np.float64)] if known else []
+        predict = len(known) < h and not loop.front_done
+        if predict:
+            parts.append(pilot.ahead(env))
+        elif not known:
+            parts.append(loop.cells[:, None, :].astype(np.float64))
+        ahead = np.concatenate(parts, axis=1)[:, : max(h, len(known))]
+        loop.pacer.set_ahead(self.grid.cell_to_ne(ahead))
+        loop.caution = []
+        if self.cfg.caution_speed_m_s > 0 and predict:
+            # where the policy may decide anew beyond what the world has already decided
             steps = pilot.decision_steps(env, pilot.ahead(env, hedge=False))
-            loop.caution = [loop.pacer.k + j for j in steps]
+            loop.caution = [loop.pacer.k + len(known) + j for j in steps]
 
     def _record_tick_end(self, tels: list[Telemetry], loop: _Loop) -> None:
         """The tracking error and the separation of the tick that has just ended."""
@@ -678,7 +730,8 @@ class Coordinator:
         # where the vehicles will be at the tick's end (the error is measured there)
         dt = cfg.tick_s
         here = loop.intended
-        there = self.grid.cell_to_ne(pilot.next_cells(loop.env))
+        nxt = loop.frames[0].cells if loop.frames else pilot.next_cells(loop.env)
+        there = self.grid.cell_to_ne(nxt)
         e_step = e_hold = 0.0
         for i in np.flatnonzero(loop.tracked):
             t = tels[i]
@@ -713,28 +766,65 @@ class Coordinator:
             return None
         return cfg.tick_hz * max(0.0, (hi - lag) / (hi - lo))
 
-    async def _step_world(self, loop: _Loop, pilot: Pilot) -> None:
-        """The world takes the pilot's pending moves; the next ones are decided at once."""
-        env, log = loop.env, self._log
-        assert log is not None
-        landed_before = env.state.landed[0].copy()
+    def _world_step(self, loop: _Loop, pilot: Pilot) -> None:
+        """The world takes the pilot's pending moves (kept as a frame until the vehicles
+        execute it); the policy decides the next step's at once."""
+        env = loop.env
+        applied = pilot.due[0].copy() if pilot.due is not None else np.full(self.n, -1)
+        chosen = pilot.chosen.copy()
         res = env.step(pilot.consume())
         loop.obs = res.obs
-        if res.info["episode_done"][0]:
+        s, t = env.state, int(env.state.t[0])
+        done = bool(res.info["episode_done"][0])
+        refresh = t % self.env_config.hazard_refresh == 0
+        loop.frames.append(
+            _Frame(
+                t=t,
+                cells=s.pos[0].copy(),
+                landed=s.landed[0].copy(),
+                chosen=chosen,
+                applied=applied,
+                done=done,
+                record=res.info["metrics"][0] if done else None,
+                wind=self._wind_cells(env) if refresh else None,
+                state=s.take(np.array([0])),
+            )
+        )
+        loop.front_done = done
+        if not done:
+            pilot.prepare(loop.obs, env)  # the next step's moves, known ahead
+
+    def _top_up(self, loop: _Loop, pilot: Pilot) -> None:
+        """Step the world until it is ``lookahead_steps`` ahead of the vehicles."""
+        while len(loop.frames) < self.cfg.lookahead_steps and pilot.ready and not loop.front_done:
+            self._world_step(loop, pilot)
+
+    async def _execute_step(self, loop: _Loop, pilot: Pilot) -> _Frame:
+        """The vehicles execute the world's next step (taken now when there is no
+        lookahead): its landings, its wind, the reference's next control point."""
+        log = self._log
+        assert log is not None
+        if not loop.frames:
+            self._world_step(loop, pilot)
+        frame = loop.frames.popleft()
+        self._top_up(loop, pilot)
+        loop.executed = frame.t
+        self._executed = frame.state
+        if frame.done:
             loop.done = True
-            log.record = res.info["metrics"][0]
-        for i in np.flatnonzero(env.state.landed[0] & ~landed_before):
+            log.record = frame.record
+        for i in np.flatnonzero(frame.landed & loop.tracked):
             await self._land(int(i), reason="world landed it")
-        loop.tracked = ~env.state.landed[0]
-        loop.prev_cells, loop.cells = loop.cells, env.state.pos[0].copy()
+        loop.tracked = ~frame.landed
+        loop.prev_cells, loop.cells = loop.cells, frame.cells
         loop.intended = self.grid.cell_to_ne(loop.cells)
-        if env.state.t[0] % self.env_config.hazard_refresh == 0:
-            self.backend.set_wind_cells(self._wind_cells(env))
+        if frame.wind is not None:
+            self.backend.set_wind_cells(frame.wind)
         if loop.pacer is not None:
             loop.pacer.commit(loop.intended, loop.pacer.ahead[:, 1:])
         if not loop.done:
-            pilot.prepare(loop.obs, env)  # the next step's moves, known ahead
-            self._lead(loop, pilot, env)
+            self._lead(loop, pilot, loop.env)
+        return frame
 
     async def _command(self, loop: _Loop, stepped: bool, tick_start: float) -> None:
         """Setpoints for every flying vehicle until the tick's end."""
@@ -832,11 +922,13 @@ class Coordinator:
         with contextlib.suppress(Exception):
             await coro
 
-    async def _finish(self, env: VecDroneDeliveryEnv) -> None:
-        """Bring every vehicle still flying down: home first unless its battery is empty."""
+    async def _finish(self) -> None:
+        """Bring every vehicle still flying down: home first unless its battery is empty
+        (the world's battery at the executed step)."""
         alt = self.cfg.altitude_m
         home = self.grid.cell_to_ne(self.home)
-        battery = env.state.battery[0]
+        assert self._executed is not None
+        battery = self._executed.battery[0]
         flying = self._flying()
         going_home = [i for i in flying if self.cfg.return_home and battery[i] > 0]
         for i in flying:
