@@ -149,6 +149,45 @@ def path_surprises(conditions: list[str], seeds: list[int], policy: str) -> dict
     }
 
 
+def reaction_delay(delays: list[int], seeds: list[int], policy: str) -> dict[str, Any]:
+    """What a lookahead of ``k`` steps costs the task where events come from outside (a
+    real patient report): the world then learns of them ``k`` steps late, measured as the
+    world stepped without vehicles with its decisions applied ``k`` steps late (the delay
+    condition's queue, :class:`~ceda.flight.pilot.Pilot`), nominal world, per ``k``."""
+    from ceda.env.core import VecDroneDeliveryEnv
+    from ceda.flight.pilot import Pilot
+
+    cfg = build_env_config("baseline", None)
+    out: dict[str, Any] = {}
+    for k in delays:
+        pol = resolve_policy(policy, cfg)
+        recs = []
+        for seed in seeds:
+            env = VecDroneDeliveryEnv(1, cfg, seed=[seed], autoreset=False)
+            pol.reset(env)
+            pilot = Pilot(pol, cfg.num_drones, k, 2)
+            obs = env.observations
+            while True:
+                pilot.prepare(obs, env)
+                if not pilot.ready:
+                    continue  # the queue fills: the world waits (the delay condition)
+                res = env.step(pilot.consume())
+                obs = res.obs
+                if res.info["episode_done"][0]:
+                    recs.append(res.info["metrics"][0])
+                    break
+        eta = np.array([r["eta"] for r in recs], dtype=float)
+        high = np.array([r["high_acuity_rate"] for r in recs], dtype=float)  # None -> nan
+        out[str(k)] = {
+            "eta": round(float(eta.mean()), 4),
+            "eta_ci95": round(float(1.96 * eta.std(ddof=1) / np.sqrt(len(eta))), 4),
+            "delivery_rate": round(float(np.mean([r["utilization"] for r in recs])), 4),
+            "high_acuity_rate": round(float(np.nanmean(high)), 4),
+        }
+        print(f"reaction delay {k}: {out[str(k)]}", flush=True)
+    return out
+
+
 def fly(overrides: dict[str, Any], condition: str, seeds: list[int], policy: str) -> dict:
     cfg = build_env_config("baseline", None)
     fc = FlightConfig(**overrides)
@@ -206,6 +245,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--stops", action="store_true", help="Also measure stopping overshoots.")
     ap.add_argument("--surprises", action="store_true", help="Also count path changes.")
+    ap.add_argument(
+        "--reaction-delays",
+        default=None,
+        help="Comma-separated k: the unflown world's eta with decisions k steps late "
+        "(what a lookahead of k costs with events from outside), on --seeds.",
+    )
     args = ap.parse_args(argv)
     seeds = _seeds(args.seeds)
     doc: dict[str, Any] = {}
@@ -231,7 +276,15 @@ def main(argv: list[str] | None = None) -> None:
             **path_surprises(args.conditions.split(","), seeds, args.policy),
         }
         print(doc["path_surprises"])
-    if args.out is not None and (args.stops or args.surprises):
+    if args.reaction_delays:
+        ks = [int(x) for x in args.reaction_delays.split(",")]
+        doc["reaction_delay"] = {
+            "policy": args.policy,
+            "seeds": seeds,
+            "condition": "nominal",
+            "delays": reaction_delay(ks, seeds, args.policy),
+        }
+    if args.out is not None and (args.stops or args.surprises or args.reaction_delays):
         write_text_atomic(args.out, json.dumps(doc, indent=1) + "\n")
     for spec in args.candidate:
         name, _, text = spec.partition("=")
@@ -242,6 +295,7 @@ def main(argv: list[str] | None = None) -> None:
             "overrides": overrides,
             "config": full,
             "seeds": seeds,
+            "policy": args.policy,
             "conditions": {},
         }
         for cond in args.conditions.split(","):

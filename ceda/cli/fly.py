@@ -81,6 +81,16 @@ TickOpt = Annotated[float, typer.Option(help="Coordinator rate (Hz).")]
 MaxTicksOpt = Annotated[
     int | None, typer.Option(help="Stop the closed loop after this many ticks.")
 ]
+LookaheadOpt = Annotated[
+    int | None,
+    typer.Option(
+        min=0,
+        max=50,
+        help="World steps the world runs ahead of its vehicles, which are led along its exact "
+        "next cells (default: FlightConfig's). It is also a reaction delay of as many steps "
+        "to events from outside the simulated world (docs/flight.md, 'Lookahead').",
+    ),
+]
 PacingOpt = Annotated[
     str | None,
     typer.Option(
@@ -143,6 +153,7 @@ def fly_cmd(
     origin: OriginOpt = "0,0",
     tick_hz: TickOpt = 4.0,
     max_ticks: MaxTicksOpt = None,
+    lookahead: LookaheadOpt = None,
     pacing: PacingOpt = None,
     setpoints: SetpointsOpt = "path",
     feedforward: FeedforwardOpt = 0.5,
@@ -240,6 +251,9 @@ def _flight_config(o: dict[str, Any]) -> Any:
             raise CedaError(f"--sync-tolerance 0 is the fixed world: drop --pacing {pacing}")
         pacing = "fixed"
     north, east = _parse_pair(o["origin"], "--origin")
+    extra: dict[str, Any] = {}
+    if o["lookahead"] is not None:
+        extra["lookahead_steps"] = o["lookahead"]
     return FlightConfig(
         tick_hz=o["tick_hz"],
         altitude_m=o["altitude"],
@@ -254,6 +268,7 @@ def _flight_config(o: dict[str, Any]) -> Any:
         # hold pacing: the world never runs more than one cell ahead of a vehicle by default
         sync_tolerance_m=tol if tol else o["cell_size"],
         telemetry_timeout_s=o["telemetry_timeout"],
+        **extra,
     )
 
 
