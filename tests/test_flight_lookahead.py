@@ -99,5 +99,5 @@ def test_an_abort_reports_the_executed_step_not_the_lookahead():
 def test_lookahead_names_bad_values():
     with pytest.raises(CedaError, match=r"lookahead_steps = -1 must be an integer in \[0, 50\]"):
         FlightConfig(lookahead_steps=-1)
-    with pytest.raises(CedaError, match="lookahead_steps = 2.5"):
+    with pytest.raises(CedaError, match=r"lookahead_steps = 2\.5"):
         FlightConfig(lookahead_steps=2.5)  # type: ignore[arg-type]
