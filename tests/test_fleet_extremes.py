@@ -88,7 +88,8 @@ def test_a_roster_given_alone_caps_the_scenarios_initial_patients():
 
 
 @pytest.mark.parametrize(("n", "m", "field"), [(2, 32, "num_patients"), (8, 8, "num_drones")])
-def test_the_shipped_network_names_the_field_it_cannot_serve(n, m, field):
-    result = runner.invoke(app, ["evaluate", "--policy", "ceda", "--episodes", "1", *sets(n, m)])
+def test_the_fixed_slot_network_names_the_field_it_cannot_serve(n, m, field):
+    args = ["evaluate", "--policy", "ceda-targets", "--episodes", "1", *sets(n, m)]
+    result = runner.invoke(app, args)
     assert result.exit_code == 2, result.output
     assert field in result.output

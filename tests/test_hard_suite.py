@@ -199,7 +199,7 @@ def test_evaluate_suite_writes_one_json_and_resumes_from_its_cache(tmp_path):
         (["--suite", "hard", "--only", "moon"], "'moon' is not in the 'hard' suite"),
         (["--only", "surge"], "--only selects scenarios of a --suite"),
         (["--suite", "hard", "--compare", "nope"], "policy 'nope' is unknown"),
-        (["--suite", "hard", "--compare", "ceda"], "cannot play scenario 'golden_hour'"),
+        (["--suite", "hard", "--compare", "ceda-targets"], "cannot play scenario 'golden_hour'"),
     ],
 )
 def test_evaluate_suite_bad_names_exit_2(args, message):
@@ -217,6 +217,19 @@ def test_reproduce_adds_the_hard_suite_section(tmp_path):
     section = report[report.index("## 11. The hard suite") :]
     assert "oracle − best online" in section and "| pyvrp |" in section
     rows = (out / "hard_suite.csv").read_text().splitlines()
-    assert len(rows) == 1 + 5 * 10  # header, 5 scenarios x 10 policies
-    # the shipped network cannot play these worlds: a note names the sizes
+    # header, 5 scenarios x (10 planners and baselines + the shipped token-set CEDA, which
+    # plays any M and N)
+    assert len(rows) == 1 + 5 * 11
+    assert sum(r.split(",")[1].startswith("CEDA") for r in rows) == 5, rows
+
+
+def test_reproduce_names_the_sizes_a_fixed_slot_network_cannot_play(tmp_path):
+    out = tmp_path / "rep"
+    args = ["reproduce", "--out", str(out), "--quick", "--only", "hard", "--episodes", "1"]
+    args += ["--policy", "ceda-targets"]
+    result = runner.invoke(app, [*args, "--set", "env.horizon=20", "--workers", "1"])
+    assert result.exit_code == 0, result.output
+    report = (out / "report.md").read_text()
     assert "num_patients: checkpoint has 8, config needs 20" in report
+    rows = (out / "hard_suite.csv").read_text().splitlines()
+    assert len(rows) == 1 + 5 * 10

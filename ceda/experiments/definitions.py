@@ -45,7 +45,6 @@ STRESS_LOADS = (("light", "light_load"), ("baseline", "baseline"), ("heavy", "he
 FLEET_SIZES = (2, 3, 4)
 FLEET_SCENARIOS = ("baseline", "dense_patients")
 FLEET_POLICIES = ("smart_edf", "vrp")
-ABLATIONS = ("none", *ABLATION_GROUPS)
 # the scenario of the ablation and of the trajectory figure (paper §5.2, §5.8)
 REFERENCE_SCENARIO = "baseline"
 QUICK_EPISODES = 4
@@ -79,7 +78,12 @@ class Learned:
     source: str  # "--policy", "--run" or "shipped"
     digest: str | None
     modes: tuple[str, ...]  # execution modes it accepts
-    ablation: bool  # whether feature groups can be zeroed
+    groups: tuple[str, ...]  # the feature groups it can zero (ABLATION_GROUPS order)
+    any_fleet: bool = False  # one network for every N (the token-set CEDA)
+
+    @property
+    def ablation(self) -> bool:
+        return bool(self.groups)
 
     def ref(self, execution: str = "centralized", ablate: Sequence[str] = ()) -> PolicyRef:
         if ablate:
@@ -254,18 +258,30 @@ def resolve_learned(opts: Options, notes: list[str]) -> Learned | None:
             )
             return None
         spec, source, digest = str(path), "shipped", file_digest(path)
-    modes, ablation = ["centralized"], True
+    modes = ["centralized"]
     try:
         resolve_policy(spec, cfg, "decentralized")
         modes.append("decentralized")
     except CedaError as exc:
         notes.append(f"The learned policy {spec!r} has no decentralized execution here: {exc}")
-    try:
-        resolve_policy(spec, cfg, "centralized", (ABLATION_GROUPS[0],))
-    except CedaError as exc:
-        ablation = False
-        notes.append(f"The learned policy {spec!r} cannot zero feature groups: {exc}")
-    return Learned(spec, source, digest, tuple(modes), ablation)
+    groups, refused = [], []
+    for g in ABLATION_GROUPS:
+        try:
+            resolve_policy(spec, cfg, "centralized", (g,))
+            groups.append(g)
+        except CedaError as exc:
+            refused.append(f"{g} ({exc})")
+    if refused:
+        notes.append(f"The learned policy {spec!r} cannot zero: {'; '.join(refused)}")
+    return Learned(spec, source, digest, tuple(modes), tuple(groups), any_fleet(spec))
+
+
+def any_fleet(spec: str) -> bool:
+    """Does one network play every fleet size (a token-set checkpoint)?"""
+    from ceda.policies.resolve import is_set_checkpoint
+
+    path = Path(spec)
+    return path.is_file() and is_set_checkpoint(path)
 
 
 def resolve_fleet(opts: Options, learned: Learned | None) -> dict[int, PolicyRef]:
@@ -275,7 +291,9 @@ def resolve_fleet(opts: Options, learned: Learned | None) -> dict[int, PolicyRef
 
     out: dict[int, PolicyRef] = {}
     base = scenario_config(REFERENCE_SCENARIO, opts.overrides)
-    if learned is not None and base.num_drones in FLEET_SIZES:
+    if learned is not None and learned.any_fleet:
+        out.update({n: learned.ref() for n in FLEET_SIZES})
+    elif learned is not None and base.num_drones in FLEET_SIZES:
         out[base.num_drones] = learned.ref()
     for n, spec in sorted(opts.fleet_policies.items()):
         if n not in FLEET_SIZES:
@@ -336,7 +354,7 @@ def ablation_jobs(opts: Options, learned: Learned) -> list[Job]:
     """(c) zero one feature group at evaluation, same network (``none``: the full model)."""
     cfg = scenario_config(REFERENCE_SCENARIO, opts.overrides)
     jobs: list[Job] = []
-    for group in ABLATIONS:
+    for group in ("none", *learned.groups):
         jobs += episode_jobs("ablation", REFERENCE_SCENARIO, cfg, learned.ref(ablate=[group]), opts)
     return jobs
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ceda.experiments import figures
-from ceda.experiments.definitions import ABLATIONS, REFERENCE_SCENARIO
+from ceda.experiments.definitions import REFERENCE_SCENARIO
 from ceda.experiments.report.common import (
     Report,
     cell,
@@ -31,16 +31,24 @@ def section_ablation(rep: Report) -> None:
     learned = plan.learned
     assert learned is not None
     conds = {}
-    for g in ABLATIONS:
+    for g in ("none", *learned.groups):
         label = learned.ref(ablate=[g]).label
         name = "full" if g == "none" else f"no {g}"
         conds[name] = summary(rep.records("ablation", REFERENCE_SCENARIO, label))
     rep.tables["ablation"] = conds
     rep.md.append(
         f"The same network on `{REFERENCE_SCENARIO}`, one feature group zeroed in every "
-        f"drone's observation at evaluation ({rep.n} episodes each; centralized execution). "
-        "Groups: `network` = low-signal window, `hazard` = wind window, `battery`, `triage` = "
-        "patient weights, `timers` = patient timers.\n"
+        f"drone's input at evaluation ({rep.n} episodes each; centralized execution). "
+        + (
+            "Groups (token features, docs/ceda-set.md): `network` = what partners report "
+            "(their tokens, claims and the partner terms of patients and stages), `battery` = "
+            "own and partners' battery, `triage` = patient weight and survival, `timers` = "
+            "patient timer and slack. The token network has no `hazard` group: hazards reach "
+            "it only through its hazard-aware step counts.\n"
+            if learned.any_fleet
+            else "Groups: `network` = low-signal window, `hazard` = wind window, `battery`, "
+            "`triage` = patient weights, `timers` = patient timers.\n"
+        )
     )
     rep.figure(
         "ablation",
