@@ -74,6 +74,7 @@ TRAIN_REWARD = RewardConfig(shaping=0.0, clean=0.0, abandon=100.0)
 DECIDE_EVERY = 10  # CEDA-set's re-decision interval (SetTrainConfig.decide_every)
 BOX = 4.0  # tokens are clipped to [-4, 4]
 DECIDE_MODES = ("events", "every")
+STAGES = len(PositionActions(1, 0.0).points)  # K staging cells
 
 HYPERPARAMS: dict[str, Any] = {
     "n_steps": 128,  # decisions per sub-env (drone) per rollout: 128 x 16 = 2048 samples
@@ -259,6 +260,19 @@ class SB3PositionPolicy:
                 "fixed slots fit one (M, N) only"
             )
 
+        self.record = False  # keep the observations and picks of airborne drones
+        self.seen: list[np.ndarray] = []
+        self.picks: list[np.ndarray] = []
+        self.illegal = 0  # picks flown as "hold"
+
+    @property
+    def clock(self) -> DecisionClock:
+        return self.driver.clock
+
+    @property
+    def choice(self) -> np.ndarray:
+        return self.driver.choice
+
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         self.driver.reset(env, worlds)
 
@@ -270,8 +284,68 @@ class SB3PositionPolicy:
             flat = self.driver.observe(env, legal)[w]
             pick, _ = self.model.predict(flat.reshape(-1, flat.shape[-1]), deterministic=True)
             choice[w] = np.asarray(pick, np.int64).reshape(len(w), -1)
+            air = ~env.state.landed[w]
+            ok = np.take_along_axis(legal[w], choice[w][..., None], -1)[..., 0]
+            self.illegal += int((~ok & air).sum())
+            if self.record:
+                self.seen.append(flat[air])
+                self.picks.append(choice[w][air])
         self.driver.commit(decided, choice, legal)
         return self.driver.moves(env, decided)
+
+
+class ChoiceCounter:
+    """Counts the kinds of choice (serve, hold, stage, land) airborne drones make at their
+    decisions, for any policy with a ``clock`` (DecisionClock) and held ``choice``."""
+
+    def __init__(self, policy: Any, m: int, k: int) -> None:
+        self.policy, self.name, self.m, self.k = policy, policy.name, m, k
+        self.kinds = dict.fromkeys(("serve", "hold", "stage", "land"), 0)
+
+    def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
+        self.policy.reset(env, worlds)
+
+    def act(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
+        air = ~env.state.landed.copy()
+        moves = self.policy.act(obs, env)
+        c = self.policy.choice[(self.policy.clock.age == 1)[:, None] & air]  # decided now
+        m, k = self.m, self.k
+        for name, hit in (
+            ("serve", c < m),
+            ("hold", c == m),
+            ("stage", (c > m) & (c <= m + k)),
+            ("land", c == m + k + 1),
+        ):
+            self.kinds[name] += int(hit.sum())
+        return moves
+
+
+def permutation_probe(
+    model: Any, cfg: EnvConfig, seen: np.ndarray, picks: np.ndarray, seed: int = 0
+) -> dict[str, float]:
+    """How often the fixed-slot policy changes its mind when only the order of the roster
+    slots changes (the same patients, relabelled): the share of decisions whose chosen
+    patient (mapped back) or choice kind differs. A permutation-equivariant network (the
+    token-set CEDA) scores 0 by construction."""
+    m = cfg.num_patients
+    a = m + 7
+    rng = np.random.default_rng(seed)
+    perm = np.stack([rng.permutation(m) for _ in range(len(seen))])  # slot i <- patient perm[i]
+    x = seen.copy()
+    p0 = F_ME
+    pat = x[:, p0 : p0 + m * F_PATIENT].reshape(len(x), m, F_PATIENT)
+    x[:, p0 : p0 + m * F_PATIENT] = np.take_along_axis(pat, perm[..., None], 1).reshape(len(x), -1)
+    legal = x[:, -a:]
+    legal[:, :m] = np.take_along_axis(legal[:, :m], perm, 1)
+    new, _ = model.predict(x, deterministic=True)
+    new = np.asarray(new, np.int64)
+    back = np.where(new < m, perm[np.arange(len(x)), np.minimum(new, m - 1)], new)
+    serve = picks < m
+    return {
+        "decisions": len(x),
+        "changed": float(np.mean(back != picks)),
+        "changed_when_serving": float(np.mean(back[serve] != picks[serve])) if serve.any() else 0.0,
+    }
 
 
 def make_vec_env(
@@ -414,6 +488,34 @@ def evaluate_all(cfg: EnvConfig, model: Any, args: argparse.Namespace) -> dict[s
     return out
 
 
+def diagnose(cfg: EnvConfig, model: Any, args: argparse.Namespace) -> dict[str, Any]:
+    """What each policy chooses on the evaluation seeds (kinds of choice, illegal picks,
+    decisions per episode) and the fixed-slot policy's permutation probe."""
+    from ceda.policies.resolve import resolve_policy
+
+    n, s0, m, k = args.eval_episodes, args.eval_seed, cfg.num_patients, STAGES
+    ppo = SB3PositionPolicy(model, cfg, args.decide)
+    ppo.record = True
+    policies = {"ppo": ChoiceCounter(ppo, m, k)}
+    policies |= {c: ChoiceCounter(resolve_policy(c, cfg), m, k) for c in args.compare}
+    out: dict[str, Any] = {}
+    for name, pol in policies.items():
+        if not hasattr(pol.policy, "clock"):
+            continue  # a planner: no held choices to count
+        recs = run_episodes(pol, cfg, n, s0, 25)
+        made = sum(pol.kinds.values())
+        out[name] = {
+            "eta": mean_ci([r["eta"] for r in recs]),
+            "drone_decisions_per_episode": made / n,  # airborne drones at decisions
+            "world_steps_per_episode": float(np.mean([r["steps"] for r in recs])),
+            "choice_share": {c: v / made for c, v in pol.kinds.items()},
+        }
+    out["ppo"]["illegal_share"] = ppo.illegal / sum(policies["ppo"].kinds.values())
+    seen, picks = np.concatenate(ppo.seen), np.concatenate(ppo.picks)
+    out["ppo"]["permutation_probe"] = permutation_probe(model, cfg, seen, picks)
+    return out
+
+
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="golden_hour")
@@ -438,6 +540,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--out", type=Path, default=Path("runs/sb3_positions"))
     p.add_argument("--json", type=Path, default=None, help="results file (OUT/results.json)")
+    p.add_argument(
+        "--diagnose",
+        type=Path,
+        default=None,
+        metavar="MODEL.zip",
+        help="no training: what MODEL and --compare choose on the evaluation seeds",
+    )
     args = p.parse_args(argv)
     for name in ("world_steps", "copies", "val_every", "val_episodes", "eval_episodes"):
         if getattr(args, name) < 1:
@@ -451,6 +560,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     args = parse_args(cli)
     torch.set_num_threads(1)
     cfg = scenario_config(args.scenario, TRAIN_REWARD)
+    if args.diagnose is not None:
+        found = diagnose(cfg, PPO.load(args.diagnose, device="cpu"), args)
+        found = {"command": " ".join(["python", "examples/sb3_positions.py", *cli]), **found}
+        path = args.json or args.diagnose.with_suffix(".diagnosis.json")
+        write_text_atomic(path, json.dumps(found, indent=1) + "\n")
+        print(json.dumps(found, indent=1))
+        return found
     print(
         f"PPO on {args.scenario}: {cfg.num_drones} drones shared, obs {obs_dim(cfg)}, "
         f"{cfg.num_patients + 7} choices, {args.world_steps} world-steps, seed {args.seed}"

@@ -160,3 +160,42 @@ def test_ppo_trains_on_a_world_step_budget(tmp_path: Path):
     recs = run_episodes(ex.SB3PositionPolicy(best, SMALL), SMALL, 2, 100_000, 2)
     assert max(r["eta"] for r in recs) <= 1.0
     assert np.isclose(np.mean([r["eta"] for r in recs]), cb.best_eta)  # best.zip is the best
+
+
+class _SlotModel:
+    """A stand-in for an SB3 model: serve the active patient with the largest score of its
+    own features (equivariant: it follows the patient, not the slot), or, with ``first``, the
+    first active slot (tied to the slot order); hold when none is active."""
+
+    def __init__(self, cfg: EnvConfig, first: bool) -> None:
+        from gymnasium import spaces
+
+        self.m, self.first = cfg.num_patients, first
+        self.observation_space = spaces.Box(-4, 4, (ex.obs_dim(cfg),))
+
+    def predict(self, x: np.ndarray, deterministic: bool = True):
+        m = self.m
+        legal = x[:, -(m + 7) :][:, :m] > 0
+        pat = x[:, F_ME : F_ME + m * F_PATIENT].reshape(len(x), m, F_PATIENT)
+        own = pat[..., :5] @ np.array([1.0, 0.37, -2.1, 5.3, 0.71])  # no ties in practice
+        score = -np.arange(m)[None].repeat(len(x), 0) if self.first else own
+        pick = np.where(legal, score, -np.inf).argmax(1)
+        return np.where(legal.any(1), pick, m), None
+
+
+def test_choice_counter_and_permutation_probe():
+    cfg = SMALL.replace(num_patients=4, n_init=4)
+    ppo = ex.SB3PositionPolicy(_SlotModel(cfg, first=False), cfg)
+    ppo.record = True
+    counter = ex.ChoiceCounter(ppo, cfg.num_patients, ex.STAGES)
+    run_episodes(counter, cfg, 2, 0, 2)
+    seen, picks = np.concatenate(ppo.seen), np.concatenate(ppo.picks)
+    assert sum(counter.kinds.values()) == len(picks) > 0
+    assert counter.kinds["serve"] == int((picks < cfg.num_patients).sum()) > 0
+    assert ppo.illegal == 0  # it only picks legal slots or hold
+    follows = ex.permutation_probe(ppo.model, cfg, seen, picks)
+    assert follows["changed"] == 0.0 and follows["decisions"] == len(picks)
+    # the same decisions, judged by a slot-order policy: relabelling changes its choice
+    slot = _SlotModel(cfg, first=True)
+    first, _ = slot.predict(seen)
+    assert ex.permutation_probe(slot, cfg, seen, first)["changed_when_serving"] > 0.2
