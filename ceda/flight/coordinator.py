@@ -749,8 +749,15 @@ class Coordinator:
             loop.why = "pace"  # neither the vehicles nor their reference are there yet
             return False
         if e_step > e_hold + cfg.step_margin_m:
-            loop.why = "lag"  # the reference is, but a vehicle lags it
-            return False
+            # the reference is, but a vehicle lags it; unless the reference stands at the
+            # next step and no vehicle lags it: a one-step blip (a held cell's step off and
+            # back) is smoothed away by the curve, and the vehicles would never get nearer
+            pos = np.array([[t.north, t.east] for t in tels])
+            at_stop = s_end >= pacer.k + 1.0 - 1e-6
+            lag = float(pacer.lags(pos, loop.tracked).max(initial=0.0))
+            if not (at_stop and lag <= cfg.lag_full_steps):
+                loop.why = "lag"
+                return False
         return True
 
     def _pace_cap(self, loop: _Loop, tels: list[Telemetry]) -> float | None:
