@@ -56,7 +56,7 @@ from pettingzoo import ParallelEnv
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.utils import set_random_seed
-from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 
 from ceda.agents.actions import DecisionClock
 from ceda.agents.positions import PositionActions
@@ -282,7 +282,7 @@ class SB3PositionPolicy:
         if decided.any():
             w = np.flatnonzero(decided)
             flat = self.driver.observe(env, legal)[w]
-            pick, _ = self.model.predict(flat.reshape(-1, flat.shape[-1]), deterministic=True)
+            pick = greedy(self.model, flat.reshape(-1, flat.shape[-1]))
             choice[w] = np.asarray(pick, np.int64).reshape(len(w), -1)
             air = ~env.state.landed[w]
             ok = np.take_along_axis(legal[w], choice[w][..., None], -1)[..., 0]
@@ -337,8 +337,7 @@ def permutation_probe(
     x[:, p0 : p0 + m * F_PATIENT] = np.take_along_axis(pat, perm[..., None], 1).reshape(len(x), -1)
     legal = x[:, -a:]
     legal[:, :m] = np.take_along_axis(legal[:, :m], perm, 1)
-    new, _ = model.predict(x, deterministic=True)
-    new = np.asarray(new, np.int64)
+    new = greedy(model, x)
     back = np.where(new < m, perm[np.arange(len(x)), np.minimum(new, m - 1)], new)
     serve = picks < m
     return {
@@ -346,6 +345,56 @@ def permutation_probe(
         "changed": float(np.mean(back != picks)),
         "changed_when_serving": float(np.mean(back[serve] != picks[serve])) if serve.any() else 0.0,
     }
+
+
+def greedy(model: Any, x: np.ndarray) -> np.ndarray:
+    """Deterministic choices for flat observations ``x`` (``[K, D]``); a maskable model
+    gets the legal choices (the observation's last ``A`` floats) as its mask."""
+    if getattr(model, "masked", False) or type(model).__name__ == "MaskablePPO":
+        a = int(model.action_space.n)
+        pick, _ = model.predict(x, deterministic=True, action_masks=x[:, -a:] > 0.5)
+    else:
+        pick, _ = model.predict(x, deterministic=True)
+    return np.asarray(pick, np.int64)
+
+
+class MasksFromObs(VecEnvWrapper):
+    """Answers MaskablePPO's ``env_method("action_masks")`` from the last observations
+    (their last ``A`` floats are the legal choices), which SuperSuit's vector env cannot."""
+
+    def __init__(self, venv: VecEnv) -> None:
+        super().__init__(venv)
+        self.a = int(venv.action_space.n)
+        self.last: np.ndarray | None = None
+
+    def reset(self) -> np.ndarray:
+        self.last = self.venv.reset()
+        return self.last
+
+    def step_wait(self) -> tuple:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        self.last = obs  # after a done: already the next episode's first observation
+        return obs, rewards, dones, infos
+
+    def has_attr(self, attr_name: str) -> bool:
+        return attr_name == "action_masks" or self.venv.has_attr(attr_name)
+
+    def env_method(self, method_name: str, *args: Any, indices: Any = None, **kw: Any) -> list:
+        if method_name != "action_masks":
+            return self.venv.env_method(method_name, *args, indices=indices, **kw)
+        assert self.last is not None, "reset() first"
+        return list(self.last[:, -self.a :] > 0.5)
+
+
+def algo_class(algo: str) -> type:
+    """``ppo`` (SB3) or ``maskable_ppo`` (sb3-contrib, optional: imported on demand)."""
+    if algo == "ppo":
+        return PPO
+    try:
+        from sb3_contrib import MaskablePPO
+    except ImportError:
+        raise CedaError("--algo maskable_ppo needs sb3-contrib: pip install sb3-contrib") from None
+    return MaskablePPO
 
 
 def make_vec_env(
@@ -442,8 +491,11 @@ def train(
     kw = {**HYPERPARAMS, **(hyperparams or {})}
     vec = make_vec_env(cfg, args.copies, args.seed, args.decide, kw["gamma"])
     warnings.filterwarnings("ignore", message="The `render_mode` attribute is not defined")
+    cls = algo_class(getattr(args, "algo", "ppo"))
+    if cls is not PPO:
+        vec = MasksFromObs(vec)
     vec = VecNormalize(vec, norm_obs=False, norm_reward=True, gamma=kw["gamma"])
-    model = PPO("MlpPolicy", vec, verbose=0, device="cpu", **kw)
+    model = cls("MlpPolicy", vec, verbose=0, device="cpu", **kw)
     args.out.mkdir(parents=True, exist_ok=True)
     cb = WorldStepBudget(
         args.world_steps,
@@ -526,6 +578,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="training budget in world-steps (CEDA-set set_v1 to its best.pt)",
     )
     p.add_argument("--decide", choices=DECIDE_MODES, default="events")
+    p.add_argument(
+        "--algo",
+        choices=("ppo", "maskable_ppo"),
+        default="ppo",
+        help="maskable_ppo: sb3-contrib's MaskablePPO, illegal choices masked",
+    )
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument("--copies", type=int, default=8, help="world copies in the VecEnv")
     p.add_argument("--val-every", type=int, default=30_000, help="world-steps between checks")
@@ -561,7 +619,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     torch.set_num_threads(1)
     cfg = scenario_config(args.scenario, TRAIN_REWARD)
     if args.diagnose is not None:
-        found = diagnose(cfg, PPO.load(args.diagnose, device="cpu"), args)
+        model = algo_class(args.algo).load(args.diagnose, device="cpu")
+        found = diagnose(cfg, model, args)
         found = {"command": " ".join(["python", "examples/sb3_positions.py", *cli]), **found}
         path = args.json or args.diagnose.with_suffix(".diagnosis.json")
         write_text_atomic(path, json.dumps(found, indent=1) + "\n")
@@ -574,11 +633,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     t0 = time.perf_counter()
     model, cb = train(cfg, args)
     wall = time.perf_counter() - t0
-    best = PPO.load(args.out / "best.zip", device="cpu")
+    best = algo_class(args.algo).load(args.out / "best.zip", device="cpu")
     result = {
         "command": " ".join(["python", "examples/sb3_positions.py", *cli]),
         "scenario": args.scenario,
         "decide": args.decide,
+        "algo": args.algo,
         "train_seed": args.seed,
         "copies": args.copies,
         "hyperparams": HYPERPARAMS,

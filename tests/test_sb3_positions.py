@@ -199,3 +199,32 @@ def test_choice_counter_and_permutation_probe():
     slot = _SlotModel(cfg, first=True)
     first, _ = slot.predict(seen)
     assert ex.permutation_probe(slot, cfg, seen, first)["changed_when_serving"] > 0.2
+
+
+def test_maskable_ppo_only_picks_legal_choices(tmp_path: Path):
+    pytest.importorskip("sb3_contrib")
+    args = argparse.Namespace(
+        world_steps=200,
+        seed=0,
+        copies=2,
+        decide="events",
+        out=tmp_path,
+        val_every=200,
+        val_episodes=2,
+        val_seed=100_000,
+        algo="maskable_ppo",
+    )
+    model, cb = ex.train(SMALL, args, verbose=False, hyperparams=TINY_PPO)
+    assert type(model).__name__ == "MaskablePPO" and cb.world_steps >= 200
+    policy = ex.SB3PositionPolicy(model, SMALL)
+    run_episodes(policy, SMALL, 2, 0, 2)
+    assert policy.illegal == 0  # masked in training and in greedy play
+    loaded = ex.algo_class("maskable_ppo").load(tmp_path / "best.zip", device="cpu")
+    assert type(loaded).__name__ == "MaskablePPO"
+
+
+def test_unmasked_ppo_picks_illegal_choices_that_fly_as_hold():
+    model = PPO("MlpPolicy", ex.make_vec_env(SMALL, 1, seed=0), device="cpu")
+    policy = ex.SB3PositionPolicy(model, SMALL)
+    recs = run_episodes(policy, SMALL, 2, 0, 2)
+    assert policy.illegal > 0 and all(r["drone_collisions"] == 0 for r in recs)
