@@ -156,8 +156,8 @@ def markdown(result: dict) -> str:
         return f"{x['mean']:.3f} ± {x['mean'] - x['ci95_low']:.3f}"
 
     lines = [
-        "| scenario | η ceda-set (centralized) | η decentralized | best online | η best online "
-        "| ceda-set − best online (paired 95 % CI) | η no triage | η no timers |",
+        "| scenario | η CEDA (centralized) | η decentralized | best online | η best online "
+        "| CEDA − best online (paired 95 % CI) | η no triage | η no timers |",
         "|---|---:|---:|---|---:|---:|---:|---:|",
     ]
     for s in HARD_SCENARIOS:
@@ -174,7 +174,7 @@ def markdown(result: dict) -> str:
         )
     lines += [
         "",
-        "| scenario | η ceda-set | best heuristic | η best | ceda-set − best (paired) |",
+        "| scenario | η CEDA | best heuristic | η best | CEDA − best (paired) |",
         "|---|---:|---|---:|---:|",
     ]
     for s in PAPER_SCENARIOS:
@@ -186,9 +186,9 @@ def markdown(result: dict) -> str:
             )
     lines += [
         "",
-        "| held-out point | what changed | η ceda-set | "
+        "| held-out point | what changed | η CEDA | "
         + " | ".join(f"η {p}" for p in result["planners"])
-        + " | ceda-set − best planner (paired) |",
+        + " | CEDA − best planner (paired) |",
         "|---|---|---:|" + "---:|" * len(result["planners"]) + "---:|",
     ]
     for s, (base, fields) in HELD_OUT.items():

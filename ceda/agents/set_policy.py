@@ -59,7 +59,7 @@ class SetPolicy:
         ablate: Sequence[str] = (),
         epsilon: float = 0.0,
         seed: int = 0,
-        name: str = "ceda-set",
+        name: str = "ceda",
         decide_every: int = 10,
     ) -> None:
         if execution not in EXECUTIONS:
@@ -105,7 +105,7 @@ class SetPolicy:
             net,
             execution,
             ablate,
-            name=f"ceda-set[{label}:{execution}]",
+            name=f"ceda[{label}:{execution}]",
             decide_every=int(data.get("decide_every", 10)),
         )
 
