@@ -173,26 +173,3 @@ def test_the_stop_distance_is_full_braking_against_the_drag():
         x += max(v, 0.0) * 1e-4
     assert stop_distance(7.0) == pytest.approx(x, abs=0.01)
     assert stop_distance(0.0) == 0.0
-
-
-@pytest.mark.parametrize("sigma", [1.3, 2.0])
-def test_a_one_step_blip_is_led_to_the_midpoint_and_dithering_hovers_there(sigma):
-    from ceda.flight.reference import widen_blips
-
-    path = GaussianPath(sigma)
-    # hold a cell, step off east and back (a held cell's keep), hold again
-    pts = _path([(0, 0)] * 10 + [(1, 0), (-1, 0)] + [(0, 0)] * 10)[None]
-    wide = widen_blips(pts, sigma)
-    assert not np.array_equal(wide, pts) and np.array_equal(wide[:, :11], pts[:, :11])
-    r_raw = path.evaluate(pts, 0, np.array([11.0]))[0][0, 0]
-    r = path.evaluate(wide, 0, np.array([11.0]))[0][0, 0]
-    assert r_raw[0] < 0.7  # the kernel alone: a third of the way to the blip's cell
-    assert r[0] == pytest.approx(1.0, abs=0.05) and r[1] == pytest.approx(0.0)
-    # dithering (every point a blip) hovers at the midpoint, widened or not
-    dither = _path([(1, 0), (-1, 0)] * 15)[None]
-    s = np.linspace(10.0, 20.0, 21)
-    hover = path.evaluate(widen_blips(dither, sigma), 0, s)[0][0]
-    assert np.allclose(hover[:, 0], 1.0, atol=0.05)
-    # nothing else moves: a corner and a straight run are no blips
-    corner = _path([(1, 0)] * 5 + [(0, 1)] * 5)[None]
-    assert np.array_equal(widen_blips(corner, sigma), corner)

@@ -229,27 +229,6 @@ class RampProfile:
         return self.s0 + self.rate * max(t, 0.0), self.rate, 0.0
 
 
-def widen_blips(pts: np.ndarray, sigma: float) -> np.ndarray:
-    """Control points ``[N, J, D]`` with every one-step blip (the point before and after it
-    equal, it elsewhere: a held cell's step off and back, a reversal after one cell)
-    moved away from its neighbours so that the smoothed curve reaches the midpoint of the
-    two cells at the blip: the kernel alone takes it only ``2 g(0)`` of the way there
-    (0.61 of a half cell at ``sigma`` 1.3), and the world's cell is then the far one for a
-    tick while the vehicle is led near the other. At the midpoint neither is more than
-    half a cell away. A run of blips (dithering) keeps its hover at the midpoint."""
-    if pts.shape[1] < 3:
-        return pts
-    gain = 0.5 * sigma * math.sqrt(2.0 * math.pi)  # 1 / (2 g(0))
-    prev, mid, nxt = pts[:, :-2], pts[:, 1:-1], pts[:, 2:]
-    blip = (prev == nxt).all(-1) & (mid != prev).any(-1)  # [N, J - 2]
-    if not blip.any():
-        return pts
-    out = pts.copy()
-    widened = prev + gain * (mid - prev)
-    out[:, 1:-1] = np.where(blip[..., None], widened, mid)
-    return out
-
-
 class Pacer:
     """Every drone's control points, the shared progress ``s`` and the setpoints along it.
 
@@ -284,12 +263,11 @@ class Pacer:
         self.k, self.s, self.pace, self.accel, self.profile = 0, 0.0, 0.0, 0.0, None
 
     def points(self) -> tuple[np.ndarray, int]:
-        """Control points ``[N, J, 2]`` and the world step of the first (one-step blips
-        widened: :func:`widen_blips`)."""
+        """Control points ``[N, J, 2]`` and the world step of the first."""
         back = self.path.window() + 1
         past = self.history[-back:]
         pts = np.concatenate([np.stack(past, axis=1), self.ahead], axis=1)
-        return widen_blips(pts, self.path.sigma), self.k - len(past) + 1
+        return pts, self.k - len(past) + 1
 
     def commit(self, cells: np.ndarray, ahead: np.ndarray) -> None:
         """The world took a step: where it put every drone, and the path ahead of that."""
