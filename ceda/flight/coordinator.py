@@ -119,8 +119,9 @@ class FlightConfig:
     horizon_steps: int = 10  # cells ahead the reference and the pace look at
     # the world runs this many steps ahead of the step the vehicles execute (docs/flight.md,
     # "Lookahead"): the vehicles are led along the world's exact next cells; the price is a
-    # reaction delay of as many steps to events from outside the simulated world
-    lookahead_steps: int = 0
+    # reaction delay of as many steps to events from outside the simulated world. 8: chosen
+    # on validation seeds (max tracking 4.7 m at 4 -> 3.3 m at 8, held 19-21 %)
+    lookahead_steps: int = 8
     # the vehicles' dynamics the pace plans with: the calibrated PX4 SIH quad (docs/flight.md)
     vehicle_accel_m_s2: float = MultirotorParams().max_accel_xy
     vehicle_drag_per_s: float = MultirotorParams().drag_per_s
