@@ -44,6 +44,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paced": {},  # the default
 }
 EXCURSION_M = 3.0
+START_STEPS = 20  # "after the start": once the world has taken this many steps
 
 
 def _seeds(text: str) -> list[int]:
@@ -196,6 +197,7 @@ def fly(overrides: dict[str, Any], condition: str, seeds: list[int], policy: str
     backend = KinematicBackend(fc.grid, cfg.zones)
     coord = Coordinator(backend, pol, cfg, cond, fc)
     means, maxes, held, samples, causes = [], [], [], [], Counter()
+    late = []  # the largest error once the world has taken START_STEPS steps
     checks = {"vehicles_landed": [], "collisions": 0, "aborted": 0, "eta": []}
     why: Counter[str] = Counter()
     ticks = 0
@@ -207,6 +209,8 @@ def fly(overrides: dict[str, Any], condition: str, seeds: list[int], policy: str
         held.append(log.wait_ticks / max(1, log.ticks))
         err = log.error_array()
         samples.append(err[np.isfinite(err)])
+        after = err[log.arrays()["env_step"] >= START_STEPS]
+        late.append(float(np.nanmax(after)) if np.isfinite(after).any() else 0.0)
         causes += excursion_causes(log)
         why.update(log.held_why)
         ticks += log.ticks
@@ -219,6 +223,7 @@ def fly(overrides: dict[str, Any], condition: str, seeds: list[int], policy: str
         "tracking_mean_m": float(np.mean(means)),
         "tracking_max_m": float(np.max(maxes)),
         "tracking_p99_m": float(np.percentile(pooled, 99)),
+        "tracking_max_after_start_m": float(np.max(late)),
         "excursions_over_3m": int((pooled > EXCURSION_M).sum()),
         "held": float(np.mean(held)),
         "held_why": {k: round(v / ticks, 4) for k, v in sorted(why.items())},

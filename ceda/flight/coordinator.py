@@ -72,6 +72,7 @@ DEFAULT_POLICY = "ceda"
 PACINGS = ("paced", "hold", "fixed")
 SETPOINTS = ("path", "cell")
 RETURN_STACK_M = 2.0  # vertical spacing of the return legs (drone i at altitude + 2 i m)
+REPOSITION_STILL_M_S = 0.3  # the closed loop starts with the vehicles this still
 
 
 @dataclass(frozen=True)
@@ -593,7 +594,11 @@ class Coordinator:
                 tel = self._tel(i)
                 off = math.hypot(tel.north - target[i, 0], tel.east - target[i, 1])
                 high = abs(tel.height - self.cfg.altitude(i)) > 0.5
-                if off > self.cfg.reposition_tolerance_m or high:
+                # and nearly still: a vehicle still coasting on from the reposition leg
+                # starts the world's first moves going the wrong way (at a fixed 4 Hz it
+                # then trailed its first straight run by 9.7 m instead of 5.3 m)
+                moving = math.hypot(tel.vn, tel.ve) > REPOSITION_STILL_M_S
+                if off > self.cfg.reposition_tolerance_m or high or moving:
                     return False
             return True
 
