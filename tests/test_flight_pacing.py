@@ -173,3 +173,25 @@ def test_the_stop_distance_is_full_braking_against_the_drag():
         x += max(v, 0.0) * 1e-4
     assert stop_distance(7.0) == pytest.approx(x, abs=0.01)
     assert stop_distance(0.0) == 0.0
+
+
+def test_the_fixed_worlds_run_up_passes_the_start_at_the_worlds_pace():
+    pacer = Pacer(GaussianPath(2.0), LIMITS)
+    start = np.array([[10.0, 10.0], [0.0, 0.0]])
+    pacer.reset(start)
+    first = start + np.array([[2.0, 0.0], [0.0, 0.0]])  # drone 1's first move fails
+    pacer.set_ahead(np.stack([first + j * (first - start) for j in range(10)], axis=1))
+    pts, j0 = pacer.points()
+    r, r1, _ = pacer.path.evaluate(pts, j0, np.array([0.0]))
+    eased = r1[0, 0, 0]
+    pacer.run_up(first)
+    pts, j0 = pacer.points()
+    assert j0 < 0 and np.allclose(pts[:, -j0], start)  # step 0 is still the start cell
+    r, r1, _ = pacer.path.evaluate(pts, j0, np.array([0.0]))
+    # straight through the start at one cell per world step, not easing out of it
+    assert eased < 1.5 and r1[0, 0] == pytest.approx([2.0, 0.0], abs=1e-4)
+    assert np.allclose(r[:, 0], start, atol=1e-4) and np.allclose(r1[1, 0], 0.0)
+    pacer.commit(first, pacer.ahead[:, 1:])
+    before = [h.copy() for h in pacer.history]
+    pacer.run_up(first)  # only before the first step
+    assert all(np.array_equal(a, b) for a, b in zip(before, pacer.history, strict=True))

@@ -703,6 +703,8 @@ class Coordinator:
             parts.append(loop.cells[:, None, :].astype(np.float64))
         ahead = np.concatenate(parts, axis=1)[:, : max(h, len(known))]
         loop.pacer.set_ahead(self.grid.cell_to_ne(ahead))
+        if self.cfg.pacing == "fixed" and loop.pacer.k == 0 and (loop.ready or loop.frames):
+            loop.pacer.run_up(loop.pacer.ahead[:, 0])
         loop.caution = []
         if self.cfg.caution_speed_m_s > 0 and predict:
             # where the policy may decide anew beyond what the world has already decided

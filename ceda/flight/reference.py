@@ -262,6 +262,20 @@ class Pacer:
         self.ahead = self.history[0][:, None, :].copy()
         self.k, self.s, self.pace, self.accel, self.profile = 0, 0.0, 0.0, 0.0, None
 
+    def run_up(self, first: np.ndarray) -> None:
+        """Before the world's first step: control points before step 0 continue the first
+        move backwards (``first``: ``[N, 2]``, where step 1 puts every drone). The curve
+        then passes the start cell at the world's pace instead of easing out of it: a
+        world that never waits sets off at one cell per tick, and the vehicle, at rest
+        there, is told so at once and accelerates at full thrust from the first instant
+        (the fixed world; the steps before 0 are never flown or measured)."""
+        if self.k != 0 or len(self.history) != 1:
+            return
+        start = self.history[0]
+        step = np.asarray(first, dtype=np.float64) - start
+        back = self.path.window() + 1
+        self.history = [start - j * step for j in range(back, 0, -1)] + [start]
+
     def points(self) -> tuple[np.ndarray, int]:
         """Control points ``[N, J, 2]`` and the world step of the first."""
         back = self.path.window() + 1
