@@ -73,6 +73,8 @@ PACINGS = ("paced", "hold", "fixed")
 SETPOINTS = ("path", "cell")
 RETURN_STACK_M = 2.0  # vertical spacing of the return legs (drone i at altitude + 2 i m)
 REPOSITION_STILL_M_S = 0.3  # the closed loop starts with the vehicles this still
+REPOSITION_SPEED_M_S = 4.0  # the streamed legs to the start cells
+REPOSITION_ACCEL_M_S2 = 2.0
 
 
 @dataclass(frozen=True)
@@ -584,10 +586,7 @@ class Coordinator:
         )
         target = self.grid.cell_to_ne(start_cells)
         self._event("reposition", cells=start_cells.tolist())
-        for i in range(self.n):
-            await self.backend.set_setpoint(
-                i, float(target[i, 0]), float(target[i, 1]), self.cfg.altitude(i)
-            )
+        await self._fly_legs(target)
 
         def there() -> bool:
             for i in range(self.n):
@@ -595,14 +594,68 @@ class Coordinator:
                 off = math.hypot(tel.north - target[i, 0], tel.east - target[i, 1])
                 high = abs(tel.height - self.cfg.altitude(i)) > 0.5
                 # and nearly still: a vehicle still coasting on from the reposition leg
-                # starts the world's first moves going the wrong way (at a fixed 4 Hz it
-                # then trailed its first straight run by 9.7 m instead of 5.3 m)
+                # sets off on the world's first moves the wrong way
                 moving = math.hypot(tel.vn, tel.ve) > REPOSITION_STILL_M_S
                 if off > self.cfg.reposition_tolerance_m or high or moving:
                     return False
             return True
 
         await self._wait(there, self.cfg.reposition_timeout_s, "reposition to the start cells")
+
+    async def _fly_legs(self, target: np.ndarray) -> None:
+        """Stream every vehicle a straight leg to ``target`` (``[N, 2]`` north, east) with a
+        trapezoidal speed and its velocity and acceleration feed-forward (the drag's
+        included), then hold the target. A single far position setpoint saturates PX4's
+        velocity loop for the whole leg, and its integrator keeps a bias of it after the
+        vehicle has stopped: a vehicle that came from the south-west then sets off
+        southward half a second late (at a fixed 4 Hz, 1–2 m more behind after the
+        start). Fed forward along the leg, the loop has nothing to integrate."""
+        cfg, b = self.cfg, self.backend
+        vmax, acc, drag = REPOSITION_SPEED_M_S, REPOSITION_ACCEL_M_S2, cfg.vehicle_drag_per_s
+        legs = []
+        for i in range(self.n):
+            tel = self._tel(i)
+            p0 = np.array([tel.north, tel.east])
+            d = target[i] - p0
+            dist = float(np.hypot(*d))
+            legs.append((p0, d / dist if dist > 1e-9 else np.zeros(2), dist))
+        # the trapezoid (a triangle on a short leg): accelerate, cruise, brake
+        t_acc = [min(vmax / acc, math.sqrt(dist / acc)) for _, _, dist in legs]
+        dur = [
+            2 * ta + max(0.0, dist - acc * ta * ta) / vmax
+            for ta, (_, _, dist) in zip(t_acc, legs, strict=True)
+        ]
+        t0, step = b.now(), 1.0 / cfg.stream_hz
+        k = 0
+        while True:
+            t = k * step
+            for i, ((p0, u, dist), ta, total) in enumerate(zip(legs, t_acc, dur, strict=True)):
+                self._tel(i)  # a vehicle that goes silent on the way is a failsafe
+                v_top = acc * ta
+                if t >= total:
+                    x, v, a = dist, 0.0, 0.0
+                elif t < ta:
+                    x, v, a = 0.5 * acc * t * t, acc * t, acc
+                elif t > total - ta:
+                    r = total - t
+                    x, v, a = dist - 0.5 * acc * r * r, acc * r, -acc
+                else:
+                    x, v, a = 0.5 * acc * ta * ta + v_top * (t - ta), v_top, 0.0
+                pos = p0 + u * x
+                ff = u * (a + drag * v)
+                await b.set_setpoint(
+                    i,
+                    float(pos[0]),
+                    float(pos[1]),
+                    cfg.altitude(i),
+                    float(u[0] * v),
+                    float(u[1] * v),
+                    (float(ff[0]), float(ff[1])),
+                )
+            if t >= max(dur, default=0.0):
+                return
+            k += 1
+            await b.sleep_until(t0 + k * step)
 
     async def _closed_loop(self, env: VecDroneDeliveryEnv) -> None:
         """Tick by tick: where the vehicles are, whether the world steps (``pacing``), and
