@@ -37,6 +37,12 @@ def sweep(path: Path) -> str:
         "vehicles down",
         "min 3-D separation (m)",
     ]
+    late = any(
+        (c["summary"].get("tracking_max_after_start_m") or {}).get("max") is not None
+        for c in doc["conditions"].values()
+    )
+    if late:  # the largest error once 20 world steps were executed (the start apart)
+        head.insert(7, "max after step 20 (m)")
     if bounds:
         head.append("bound on mean (m)")
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -55,6 +61,9 @@ def sweep(path: Path) -> str:
             f"{s['vehicles_landed']['mean']:.2f}",
             f"{s['min_separation_m']['min']:.2f}",
         ]
+        if late:
+            after = (s.get("tracking_max_after_start_m") or {}).get("max")
+            cells.insert(7, f"{after:.2f}" if after is not None else "—")
         if bounds:
             b = bounds.get(name, {})
             cells.append(f"{b['mean_dual_m']:.2f} (best found {b['mean_primal_m']:.2f})")
@@ -64,15 +73,24 @@ def sweep(path: Path) -> str:
 
 def candidates(path: Path, names: list[str]) -> str:
     doc = json.loads(path.read_text())["candidates"]
+    names = names or list(doc)
+    # the largest error after the world's first 20 steps, where the candidates have it
+    late = any(
+        "tracking_max_after_start_m" in r for n in names for r in doc[n]["conditions"].values()
+    )
     head = ["candidate", "condition", "seeds", "mean (m)", "max (m)", "p99 (m)", "> 3 m", "held"]
+    if late:
+        head.insert(5, "max after step 20 (m)")
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name in names or list(doc):
+    for name in names:
         c = doc[name]
         seeds = f"{c['seeds'][0]}–{c['seeds'][-1]}"
         for cond, r in c["conditions"].items():
+            after = r.get("tracking_max_after_start_m")
+            extra = (f"{after:.2f} | " if after is not None else "— | ") if late else ""
             rows.append(
                 f"| {name} | {cond} | {seeds} | {r['tracking_mean_m']:.2f} | "
-                f"{r['tracking_max_m']:.2f} | {r['tracking_p99_m']:.2f} | "
+                f"{r['tracking_max_m']:.2f} | {extra}{r['tracking_p99_m']:.2f} | "
                 f"{r['excursions_over_3m']} | {r['held']:.2f} |"
             )
     return "\n".join(rows)

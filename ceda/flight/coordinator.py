@@ -73,6 +73,7 @@ PACINGS = ("paced", "hold", "fixed")
 SETPOINTS = ("path", "cell")
 RETURN_STACK_M = 2.0  # vertical spacing of the return legs (drone i at altitude + 2 i m)
 REPOSITION_STILL_M_S = 0.3  # the closed loop starts with the vehicles this still
+START_STEPS = 20  # "after the start": once the vehicles have executed this many world steps
 REPOSITION_SPEED_M_S = 4.0  # the streamed legs to the start cells
 REPOSITION_ACCEL_M_S2 = 2.0
 
@@ -294,11 +295,20 @@ class EpisodeLog:
         err = self.error_array()
         vals = err[np.isfinite(err)]
         if vals.size == 0:
-            return {"tracking_mean_m": None, "tracking_max_m": None, "tracking_rms_m": None}
+            return {
+                "tracking_mean_m": None,
+                "tracking_max_m": None,
+                "tracking_rms_m": None,
+                "tracking_max_after_start_m": None,
+            }
+        # the start (a fixed world sets off at 8 m/s from rest) apart: after step 20
+        late = err[np.asarray(self.env_step[: len(err)]) >= START_STEPS]
+        late = late[np.isfinite(late)]
         return {
             "tracking_mean_m": float(vals.mean()),
             "tracking_max_m": float(vals.max()),
             "tracking_rms_m": float(np.sqrt((vals**2).mean())),
+            "tracking_max_after_start_m": float(late.max()) if late.size else None,
         }
 
     def summary(self) -> dict[str, Any]:

@@ -45,6 +45,7 @@ _AGGREGATED = (
     "overruns",
     "wait_ticks",
     "held",  # share of the ticks the world was held (pacing)
+    "tracking_max_after_start_m",  # the largest error once 20 world steps were executed
     "flight_s",
     "wall_s",
 )
@@ -119,7 +120,13 @@ def condition_summary(logs: Sequence[EpisodeLog]) -> dict[str, Any]:
     eps = [log.summary() for log in logs]
     out: dict[str, Any] = {"episodes": len(eps)}
     for key in _AGGREGATED:
-        how = "max" if key == "tracking_max_m" else "min" if key == "min_separation_m" else "mean"
+        how = (
+            "max"
+            if key in ("tracking_max_m", "tracking_max_after_start_m")
+            else "min"
+            if key == "min_separation_m"
+            else "mean"
+        )
         out[key] = _stats([e.get(key) for e in eps], how)
     pooled = np.concatenate([log.error_array().ravel() for log in logs]) if logs else np.zeros(0)
     pooled = pooled[np.isfinite(pooled)]
