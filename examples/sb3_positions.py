@@ -61,7 +61,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 from ceda.agents.actions import DecisionClock
 from ceda.agents.positions import PositionActions
 from ceda.agents.tokens import F_ME, F_PARTNER, F_PATIENT, F_STAGE, PartnerView, tokens
-from ceda.agents.worlds import scenario_config
+from ceda.agents.worlds import HELD_OUT, scenario_config
 from ceda.config import EnvConfig, RewardConfig, write_bytes_atomic, write_text_atomic
 from ceda.env.core import VecDroneDeliveryEnv
 from ceda.errors import CedaError
@@ -301,14 +301,19 @@ class ChoiceCounter:
     def __init__(self, policy: Any, m: int, k: int) -> None:
         self.policy, self.name, self.m, self.k = policy, policy.name, m, k
         self.kinds = dict.fromkeys(("serve", "hold", "stage", "land"), 0)
+        self.switched = 0  # decisions that replaced a different held choice
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         self.policy.reset(env, worlds)
 
     def act(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
         air = ~env.state.landed.copy()
+        held = np.array(self.policy.choice, copy=True)
         moves = self.policy.act(obs, env)
-        c = self.policy.choice[(self.policy.clock.age == 1)[:, None] & air]  # decided now
+        now = (self.policy.clock.age == 1)[:, None] & air  # decided now
+        c = self.policy.choice[now]
+        if held.shape == self.policy.choice.shape:
+            self.switched += int((held[now] != c).sum())
         m, k = self.m, self.k
         for name, hit in (
             ("serve", c < m),
@@ -551,16 +556,22 @@ def diagnose(cfg: EnvConfig, model: Any, args: argparse.Namespace) -> dict[str, 
     policies = {"ppo": ChoiceCounter(ppo, m, k)}
     policies |= {c: ChoiceCounter(resolve_policy(c, cfg), m, k) for c in args.compare}
     out: dict[str, Any] = {}
+    etas: dict[str, list[float]] = {}
     for name, pol in policies.items():
-        if not hasattr(pol.policy, "clock"):
-            continue  # a planner: no held choices to count
-        recs = run_episodes(pol, cfg, n, s0, 25)
+        plan = not hasattr(pol.policy, "clock")  # a planner: no held choices to count
+        recs = run_episodes(pol.policy if plan else pol, cfg, n, s0, 25)
+        etas[name] = [r["eta"] for r in recs]
+        out[name] = {"eta": mean_ci(etas[name])}
+        if name != "ppo":
+            out["ppo"][f"minus_{name}"] = mean_ci(np.subtract(etas["ppo"], etas[name]))
+        if plan:
+            continue
         made = sum(pol.kinds.values())
-        out[name] = {
-            "eta": mean_ci([r["eta"] for r in recs]),
+        out[name] |= {
             "drone_decisions_per_episode": made / n,  # airborne drones at decisions
             "world_steps_per_episode": float(np.mean([r["steps"] for r in recs])),
             "choice_share": {c: v / made for c, v in pol.kinds.items()},
+            "switch_share": pol.switched / made,
         }
     out["ppo"]["illegal_share"] = ppo.illegal / sum(policies["ppo"].kinds.values())
     seen, picks = np.concatenate(ppo.seen), np.concatenate(ppo.picks)
@@ -571,6 +582,12 @@ def diagnose(cfg: EnvConfig, model: Any, args: argparse.Namespace) -> dict[str, 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="golden_hour")
+    p.add_argument(
+        "--held-out",
+        choices=sorted(HELD_OUT),
+        default=None,
+        help="with --diagnose: play this point of CEDA-set's held-out grid instead",
+    )
     p.add_argument(
         "--world-steps",
         type=int,
@@ -609,6 +626,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     for name in ("world_steps", "copies", "val_every", "val_episodes", "eval_episodes"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} = {getattr(args, name)} must be >= 1")
+    if args.held_out and args.diagnose is None:
+        p.error("--held-out evaluates a trained model: give --diagnose MODEL.zip")
     args.compare = [c for c in args.compare.split(",") if c]
     return args
 
@@ -618,10 +637,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     args = parse_args(cli)
     torch.set_num_threads(1)
     cfg = scenario_config(args.scenario, TRAIN_REWARD)
+    if args.held_out:  # a point of CEDA-set's generalization grid (same M and N only)
+        base, changed = HELD_OUT[args.held_out]
+        cfg = scenario_config(base, TRAIN_REWARD, **changed)
     if args.diagnose is not None:
         model = algo_class(args.algo).load(args.diagnose, device="cpu")
         found = diagnose(cfg, model, args)
+        world = args.held_out or args.scenario
         found = {"command": " ".join(["python", "examples/sb3_positions.py", *cli]), **found}
+        found |= {"world": world, "config": cfg.to_dict()}
         path = args.json or args.diagnose.with_suffix(".diagnosis.json")
         write_text_atomic(path, json.dumps(found, indent=1) + "\n")
         print(json.dumps(found, indent=1))

@@ -191,6 +191,7 @@ def test_choice_counter_and_permutation_probe():
     run_episodes(counter, cfg, 2, 0, 2)
     seen, picks = np.concatenate(ppo.seen), np.concatenate(ppo.picks)
     assert sum(counter.kinds.values()) == len(picks) > 0
+    assert 0 < counter.switched <= len(picks)
     assert counter.kinds["serve"] == int((picks < cfg.num_patients).sum()) > 0
     assert ppo.illegal == 0  # it only picks legal slots or hold
     follows = ex.permutation_probe(ppo.model, cfg, seen, picks)
