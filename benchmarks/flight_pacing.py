@@ -97,6 +97,27 @@ def stop_overshoot(speed: float) -> float:
     return far
 
 
+def start_gap(speed: float, tick_s: float = 0.25) -> float:
+    """The calibrated model at rest when a world sets off at ``speed`` m/s in a straight
+    line (a fixed 4 Hz world's start): the largest gap at the tick ends when the vehicle
+    is commanded full thrust along the line from the first instant (a velocity setpoint
+    beyond its top speed with a saturating feed-forward), which no setpoint can beat: the
+    position of a vehicle whose tilt is at the limit all the way is the farthest it can be
+    at every instant. The point mass without PX4's response reaches
+    :func:`~ceda.flight.bound.surprise_bounds`' ``start``."""
+    from ceda.flight.vehicle import SimMultirotor
+
+    v = SimMultirotor()
+    v.place(0.0, 0.0, 5.0)
+    worst, t = 0.0, 0.0
+    while t < 8.0:
+        v.set_offboard_setpoint(None, (v.p.max_speed_xy, 0.0, 0.0), acc=(2 * v.p.max_accel_xy, 0.0))
+        v.advance(tick_s)
+        t += tick_s
+        worst = max(worst, speed * t - v.n)
+    return worst
+
+
 def path_surprises(conditions: list[str], seeds: list[int], policy: str) -> dict[str, Any]:
     """How often a moving drone's path changes under it (no flying: the world and the
     policy only). At each world step the pilot's prediction of the step after next is
@@ -269,6 +290,7 @@ def main(argv: list[str] | None = None) -> None:
         for speed in (4.0, 5.0, 6.0, 7.0, 8.0):
             rows[f"{speed:g}"] = {
                 "model_overshoot_m": round(stop_overshoot(speed), 3),
+                "model_start_gap_m": round(start_gap(speed), 3),
                 "braking_bound_m": round(stop_distance(speed), 3),
                 **{f"fixed_{k}_bound_m": round(x, 3) for k, x in surprise_bounds(speed).items()},
             }
