@@ -3,7 +3,7 @@
 
     for s in baseline high_network_stress fast_decay slow_decay dense_patients sparse_patients; do
       ceda evaluate \\
-        --compare ceda,random_targets,naive_nnpw,smart_edf,smart_nnpw,slf,pds,vrp,oracle \\
+        --compare ceda,ceda-targets,random_targets,naive_nnpw,smart_edf,smart_nnpw,slf,pds,vrp,oracle \\
         --execution both --scenario $s --episodes 100 --seed 0 \\
         --json docs/results/model_card_$s.json
     done
@@ -11,6 +11,7 @@
 
 The last table is paired: every policy played the same seeds, so CEDA's per-episode η minus
 another policy's on the same episode has a far tighter interval than two separate means.
+The first policy of ``--compare`` is the one the targets and the paired table are about.
 """
 
 from __future__ import annotations
