@@ -242,3 +242,47 @@ def test_train_set_runs_logs_checkpoints_and_resumes(tmp_path):
 
         save_checkpoint(tmp_path / "other.pt", {"model": {}, "config": {}, "signature": {}})
         SetPolicy.from_checkpoint(tmp_path / "other.pt")
+
+
+def test_v2_worlds_cover_overload_and_calm_and_keep_v1_draws():
+    from ceda.agents.worlds import DISTRIBUTIONS
+
+    r = RewardConfig()
+    v1 = [WorldDistribution().sample(np.random.default_rng(7), r) for _ in range(3)]
+    assert v1 == [DISTRIBUTIONS["v1"].sample(np.random.default_rng(7), r) for _ in range(3)]
+    rng = np.random.default_rng(0)
+    worlds = [DISTRIBUTIONS["v2"].sample(rng, r) for _ in range(600)]
+    load = np.array([w.spawn_interval * w.num_drones for w in worlds])
+    assert (load <= 20).any()  # surge's load (a spawn every 10 steps for 2 drones)
+    assert sum(w.spawn_interval >= 100 and w.t_max >= 200 for w in worlds) >= 10
+    # no drawn world reaches a held-out value on the field that point changes
+    for name, (_, fields) in HELD_OUT.items():
+        hit = [
+            w
+            for w in worlds
+            if all(getattr(w, k) == v for k, v in fields.items() if k != "num_obstacles")
+        ]
+        assert not hit, name
+
+
+def test_a_saved_set_config_is_read_back_whole(tmp_path):
+    import dataclasses
+    import json
+
+    from ceda.agents.worlds import DISTRIBUTIONS
+    from ceda.config import from_dict
+
+    cfg = SetTrainConfig(minutes=5.0, distribution=DISTRIBUTIONS["v2"])
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(dataclasses.asdict(cfg)))
+    assert from_dict(SetTrainConfig, json.loads(path.read_text())) == cfg
+
+
+def test_train_set_names_an_unknown_world_distribution(tmp_path):
+    from typer.testing import CliRunner
+
+    from ceda.cli.main import app
+
+    result = CliRunner().invoke(app, ["train-set", "--out", str(tmp_path / "r"), "--worlds", "v9"])
+    assert result.exit_code == 2
+    assert "--worlds 'v9' is unknown: choose one of v1, v2" in result.output

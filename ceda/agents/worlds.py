@@ -36,6 +36,19 @@ class WorldDistribution:
     signal_radius: tuple[int, int] = (2, 5)
     battery_capacity: tuple[float, float] = (55.0, 100.0)
     p_paper: float = 0.2  # share of rounds that play one of the paper's six scenarios
+    # v2 (off in v1): a share of overloaded worlds, whose per-drone arrival interval
+    # ``spawn_interval × N`` is drawn from ``overload_interval`` (the spawn interval is
+    # that over N, clipped to ``spawn_interval``). v1 drew the two apart, so overload was
+    # rare (2.5 % of draws have an interval <= 30; none of the shipped run's first 40
+    # rounds did; `surge` has 20)
+    p_overload: float = 0.0
+    overload_interval: tuple[int, int] = (16, 30)
+    # v2 (off in v1): a share of calm worlds, few patients with long timers arriving
+    # slowly (`sparse_patients`-like, which v1 met only in its paper rounds)
+    p_calm: float = 0.0
+    calm_spawn_interval: tuple[int, int] = (60, 120)
+    calm_t_max: tuple[int, int] = (100, 250)
+    calm_num_patients: tuple[int, int] = (6, 12)
 
     def sample(self, rng: np.random.Generator, reward: RewardConfig) -> EnvConfig:
         def i(r: tuple[int, int]) -> int:
@@ -63,6 +76,17 @@ class WorldDistribution:
             "signal_radius": i(self.signal_radius),
             "battery_capacity": f(self.battery_capacity),
         }
+        if self.p_overload > 0.0 and rng.random() < self.p_overload:
+            lo, hi = self.spawn_interval
+            per = i(self.overload_interval) / fields["num_drones"]
+            fields["spawn_interval"] = int(np.clip(round(per), lo, hi))
+        elif self.p_calm > 0.0 and rng.random() < self.p_calm:
+            fields |= {
+                "spawn_interval": i(self.calm_spawn_interval),
+                "t_max": i(self.calm_t_max),
+                "num_patients": i(self.calm_num_patients),
+            }
+            fields["n_init"] = min(fields["n_init"], fields["num_patients"])
         if rng.random() < self.p_clusters:
             fields |= {
                 "spawn_layout": "clusters",
@@ -70,6 +94,13 @@ class WorldDistribution:
                 "cluster_radius": i(self.cluster_radius),
             }
         return EnvConfig(**fields, reward=reward)
+
+
+# named distributions (``ceda train-set --worlds NAME``); v1 trained the shipped network
+DISTRIBUTIONS: dict[str, WorldDistribution] = {
+    "v1": WorldDistribution(),
+    "v2": WorldDistribution(p_overload=0.25, p_calm=0.12),
+}
 
 
 def scenario_config(name: str, reward: RewardConfig, **over: Any) -> EnvConfig:

@@ -23,6 +23,9 @@ def train_set_cmd(
     minutes: Annotated[float, typer.Option(help="Stop after this much training (0: none).")] = 0.0,
     num_envs: Annotated[int, typer.Option(help="Episodes played together per round.")] = 16,
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
+    worlds: Annotated[
+        str, typer.Option(help="The world distribution: v1 (the shipped run's) or v2.")
+    ] = "v1",
     resume: Annotated[bool, typer.Option(help="Continue the run in --out.")] = False,
     quiet: Annotated[bool, typer.Option(help="No per-round line.")] = False,
 ) -> None:
@@ -30,20 +33,30 @@ def train_set_cmd(
     import json
 
     from ceda.agents.set_train import SetTrainConfig, train_set
+    from ceda.agents.worlds import DISTRIBUTIONS
+    from ceda.config import from_dict
 
     try:
         if resume:
             if not (out / "checkpoint.pt").exists():
                 raise CedaError(f"cannot resume: {str(out / 'checkpoint.pt')!r} does not exist")
-            saved = json.loads((out / "config.json").read_text())
-            saved.pop("distribution", None)
-            saved.pop("reward", None)
-            cfg = SetTrainConfig(**saved)
-            cfg = dataclasses.replace(cfg, rounds=rounds, minutes=minutes)
+            # the saved config whole (its world distribution and reward included)
+            saved = from_dict(SetTrainConfig, json.loads((out / "config.json").read_text()))
+            cfg = dataclasses.replace(saved, rounds=rounds, minutes=minutes)
         else:
             if (out / "checkpoint.pt").exists():
                 raise CedaError(f"{str(out)!r} already holds a run: pass --resume to continue it")
-            cfg = SetTrainConfig(rounds=rounds, minutes=minutes, num_envs=num_envs, seed=seed)
+            if worlds not in DISTRIBUTIONS:
+                raise CedaError(
+                    f"--worlds {worlds!r} is unknown: choose one of {', '.join(DISTRIBUTIONS)}"
+                )
+            cfg = SetTrainConfig(
+                rounds=rounds,
+                minutes=minutes,
+                num_envs=num_envs,
+                seed=seed,
+                distribution=DISTRIBUTIONS[worlds],
+            )
         c = train_set(cfg, out, resume=resume, quiet=quiet)
     except CedaError as exc:
         fail(exc)
