@@ -171,15 +171,18 @@ def path_surprises(conditions: list[str], seeds: list[int], policy: str) -> dict
     }
 
 
-def reaction_delay(delays: list[int], seeds: list[int], policy: str) -> dict[str, Any]:
+def reaction_delay(
+    delays: list[int], seeds: list[int], policy: str, condition: str = "nominal"
+) -> dict[str, Any]:
     """What a lookahead of ``k`` steps costs the task where events come from outside (a
     real patient report): the world then learns of them ``k`` steps late, measured as the
     world stepped without vehicles with its decisions applied ``k`` steps late (the delay
-    condition's queue, :class:`~ceda.flight.pilot.Pilot`), nominal world, per ``k``."""
+    condition's queue, :class:`~ceda.flight.pilot.Pilot`), in ``condition``'s world (its
+    own delay aside), per ``k``."""
     from ceda.env.core import VecDroneDeliveryEnv
     from ceda.flight.pilot import Pilot
 
-    cfg = build_env_config("baseline", None)
+    cfg = parse_condition([condition]).apply(build_env_config("baseline", None))
     out: dict[str, Any] = {}
     for k in delays:
         pol = resolve_policy(policy, cfg)
@@ -206,7 +209,7 @@ def reaction_delay(delays: list[int], seeds: list[int], policy: str) -> dict[str
             "delivery_rate": round(float(np.mean([r["utilization"] for r in recs])), 4),
             "high_acuity_rate": round(float(np.nanmean(high)), 4),
         }
-        print(f"reaction delay {k}: {out[str(k)]}", flush=True)
+        print(f"{condition}: reaction delay {k}: {out[str(k)]}", flush=True)
     return out
 
 
@@ -305,12 +308,15 @@ def main(argv: list[str] | None = None) -> None:
         print(doc["path_surprises"])
     if args.reaction_delays:
         ks = [int(x) for x in args.reaction_delays.split(",")]
-        doc["reaction_delay"] = {
-            "policy": args.policy,
-            "seeds": seeds,
-            "condition": "nominal",
-            "delays": reaction_delay(ks, seeds, args.policy),
-        }
+        doc.setdefault("reaction_delay", {})
+        for cond in args.conditions.split(","):
+            if cond == "delay":
+                continue  # the delay condition is this measurement with k = 3
+            doc["reaction_delay"][cond] = {
+                "policy": args.policy,
+                "seeds": seeds,
+                "delays": reaction_delay(ks, seeds, args.policy, cond),
+            }
     if args.out is not None and (args.stops or args.surprises or args.reaction_delays):
         write_text_atomic(args.out, json.dumps(doc, indent=1) + "\n")
     for spec in args.candidate:
