@@ -468,8 +468,8 @@ def test_paced_world_is_the_unflown_world_at_another_pace():
     assert np.array_equal(ap["applied"][ap["applied"][:, 0] >= 0], af["applied"][3:])
     stepped = np.diff(np.concatenate([[0], ap["env_step"]]))
     assert set(stepped.tolist()) <= {0, 1} and paced.wait_ticks == (stepped == 0).sum() - 3
-    # and the vehicles track it far better than the fixed world's
-    assert paced.summary()["tracking_mean_m"] < 0.5 * fixed.summary()["tracking_mean_m"]
+    # and the vehicles track it better than the fixed world's (both with the lookahead)
+    assert paced.summary()["tracking_mean_m"] < 0.7 * fixed.summary()["tracking_mean_m"]
 
 
 def test_flight_config_names_bad_values():

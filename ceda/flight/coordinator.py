@@ -73,6 +73,7 @@ PACINGS = ("paced", "hold", "fixed")
 SETPOINTS = ("path", "cell")
 RETURN_STACK_M = 2.0  # vertical spacing of the return legs (drone i at altitude + 2 i m)
 REPOSITION_STILL_M_S = 0.3  # the closed loop starts with the vehicles this still
+TOP_UP_PER_TICK = 2  # the lookahead fills at up to 2 world steps per tick (1 net at 4 Hz)
 START_STEPS = 20  # "after the start": once the vehicles have executed this many world steps
 REPOSITION_SPEED_M_S = 4.0  # the streamed legs to the start cells
 REPOSITION_ACCEL_M_S2 = 2.0
@@ -392,6 +393,7 @@ class _Loop:
     frames: deque[_Frame] = field(default_factory=deque)  # taken, not executed yet
     front_done: bool = False  # the world's episode has ended (maybe not executed yet)
     executed: int = 0  # world steps the vehicles have executed
+    top_up_left: int = 0  # world steps the lookahead may still take in this tick
 
     def __post_init__(self) -> None:
         s = self.env.state
@@ -698,6 +700,7 @@ class Coordinator:
             # ---- the world: its next moves (and the lookahead's steps), then whether the
             # vehicles execute the next step now
             filling = False
+            loop.top_up_left = TOP_UP_PER_TICK
             if not pilot.ready and not loop.front_done:
                 pilot.prepare(loop.obs, env)  # the first tick, and while the delay queue fills
                 filling = not pilot.ready
@@ -873,8 +876,16 @@ class Coordinator:
             pilot.prepare(loop.obs, env)  # the next step's moves, known ahead
 
     def _top_up(self, loop: _Loop, pilot: Pilot) -> None:
-        """Step the world until it is ``lookahead_steps`` ahead of the vehicles."""
-        while len(loop.frames) < self.cfg.lookahead_steps and pilot.ready and not loop.front_done:
+        """Step the world towards ``lookahead_steps`` ahead of the vehicles, at most
+        ``TOP_UP_PER_TICK`` steps in a tick: the policy's calls take time, and a burst of
+        them at the start would hold up the setpoint stream (at 4x time, 0.6 s)."""
+        while (
+            len(loop.frames) < self.cfg.lookahead_steps
+            and loop.top_up_left > 0
+            and pilot.ready
+            and not loop.front_done
+        ):
+            loop.top_up_left -= 1
             self._world_step(loop, pilot)
 
     async def _execute_step(self, loop: _Loop, pilot: Pilot) -> _Frame:
