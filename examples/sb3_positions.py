@@ -8,8 +8,10 @@ What a MARL researcher would try first, on the same footing as the token-set CED
   rule and battery failsafe. SB3's PPO has no action masking, so an **illegal choice is
   flown as "hold"** (serving a patient that is not active, landing while patients are
   active and the battery is fine); the legal mask is part of the observation and of
-  ``infos[agent]["action_mask"]``. sb3-contrib's MaskablePPO would mask, but it is not
-  installed and does not go through SuperSuit's parameter-sharing conversion as is.
+  ``infos[agent]["action_mask"]``. ``--algo maskable_ppo`` trains sb3-contrib's
+  MaskablePPO (an optional install) instead; SuperSuit's vector env cannot answer its
+  ``env_method("action_masks")``, so :class:`MasksFromObs` reads the masks from the
+  observations.
 * **The same information.** Each drone's observation is its CEDA-set tokens
   (:func:`~ceda.agents.tokens.tokens`, centralized view of the partners) flattened into
   fixed slots: ``me`` (9), every roster patient j in slot j (M × 11, zeros where not
@@ -25,6 +27,10 @@ What a MARL researcher would try first, on the same footing as the token-set CED
 
     python examples/sb3_positions.py --scenario golden_hour --world-steps 371571 \\
         --seed 0 --out runs/sb3_positions_golden --json docs/results/marl_compare.json
+
+``--diagnose MODEL.zip`` plays a trained model instead (choice kinds, illegal picks, the
+permutation probe; ``--held-out NAME`` on a point of CEDA-set's held-out grid with the
+same M and N). Results and the reasons: docs/interop.md.
 
 Writes ``OUT/model.zip`` (last), ``OUT/best.zip`` (best on validation seeds 100 000+),
 ``OUT/validation.csv`` and the results JSON: PPO's greedy episodes on evaluation seeds
