@@ -803,6 +803,14 @@ class Coordinator:
         # "paced": the step that leaves the worst vehicle nearer the world's cell, judged
         # where the vehicles will be at the tick's end (the error is measured there)
         dt = cfg.tick_s
+        pacer = loop.pacer
+        assert pacer is not None
+        if pacer.s < pacer.k - 0.5:
+            # the reference is behind the world's step already (the shared pace waited for
+            # a vehicle in a gust): another step would take every other drone's cell
+            # further from where its vehicle is led
+            loop.why = "lag"
+            return False
         here = loop.intended
         nxt = loop.frames[0].cells if loop.frames else pilot.next_cells(loop.env)
         there = self.grid.cell_to_ne(nxt)
@@ -816,8 +824,6 @@ class Coordinator:
             return True
         # the reference is past the midpoint: step unless that leaves a vehicle much
         # further behind (no two vehicles can then hold the world for each other)
-        pacer = loop.pacer
-        assert pacer is not None
         s_end = pacer.plan(loop.tracked, caution=loop.caution).at(dt)[0]
         if s_end < pacer.k + 0.5:
             loop.why = "pace"  # neither the vehicles nor their reference are there yet
