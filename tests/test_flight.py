@@ -555,3 +555,27 @@ def test_fly_bad_input_is_a_one_line_error(tmp_path, args, message):
 def test_fly_help():
     result = runner.invoke(app, ["fly", "--help"])
     assert result.exit_code == 0 and "--sweep" in result.output
+
+
+def test_the_loop_starts_with_the_vehicles_nearly_still_on_their_start_cells():
+    # a vehicle still coasting on from its reposition leg sets off the wrong way
+    cfg = EnvConfig()
+    fc = FlightConfig(max_ticks=2)
+    be = KinematicBackend(fc.grid, cfg.zones)
+    co = Coordinator(be, make_policy("smart_edf"), cfg, parse_condition("nominal"), fc)
+    seen: dict[str, list[float]] = {}
+    loop = co._closed_loop
+
+    async def at_the_start(env):
+        seen["speed"] = [math.hypot(v.vn, v.ve) for v in be.vehicles]
+        starts = GridFrame().cell_to_ne(np.asarray(env.starts))
+        seen["off"] = [
+            math.hypot(*(np.array(be.frames[i].to_grid(v.n, v.e)) - starts[i]))
+            for i, v in enumerate(be.vehicles)
+        ]
+        return await loop(env)
+
+    co._closed_loop = at_the_start  # type: ignore[method-assign]
+    log = asyncio.run(co.run_episode(0))
+    assert log.aborted is None
+    assert max(seen["speed"]) < 0.35 and max(seen["off"]) < 0.6
