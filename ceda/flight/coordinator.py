@@ -25,6 +25,14 @@ policy for the next step's moves at once; then stream the setpoints until the ti
 flown and ahead, at a pace shared by all vehicles, :mod:`ceda.flight.reference`;
 ``cell``: the cell's centre with a velocity feed-forward, once). docs/flight.md, "Pacing".
 
+**Lookahead (``lookahead_steps``, 8).** The world is stepped, and the policy asked, that
+many steps before the vehicles fly them: each step taken is kept as a frame, and the pacing
+decides when the vehicles *execute* the next frame (with 0, the world steps then). The
+vehicles are led along the frames' exact cells; the tracking error, the landings, the wind
+and any abort's record belong to the executed step. Nothing the vehicles do changes a
+world step, so the record is the unflown episode's; with events from outside the
+simulation the lookahead is a reaction delay of as many steps (docs/flight.md).
+
 **Phases.** connect (by the backend, once) -> arm (retried until the autopilot is ready)
 -> take off -> offboard (setpoints streamed first) -> reposition to the start cells ->
 closed loop -> return the drones still in the air to their landing zones and land ->
