@@ -1,9 +1,9 @@
 """Render the evaluation tables of docs/model-card.md from the JSON files that
 ``ceda evaluate`` wrote (no number is typed by hand):
 
+    P=ceda,ceda-targets,random_targets,naive_nnpw,smart_edf,smart_nnpw,slf,pds,vrp,oracle
     for s in baseline high_network_stress fast_decay slow_decay dense_patients sparse_patients; do
-      ceda evaluate \\
-        --compare ceda,ceda-targets,random_targets,naive_nnpw,smart_edf,smart_nnpw,slf,pds,vrp,oracle \\
+      ceda evaluate --compare $P \\
         --execution both --scenario $s --episodes 100 --seed 0 \\
         --json docs/results/model_card_$s.json
     done
