@@ -93,3 +93,15 @@ def test_the_fixed_slot_network_names_the_field_it_cannot_serve(n, m, field):
     result = runner.invoke(app, args)
     assert result.exit_code == 2, result.output
     assert field in result.output
+
+
+def test_eight_vehicles_in_adjacent_cells_start_although_some_keep_wobbling(tmp_path):
+    # 8 start cells packed round the centre of a 16 x 16 map: some simulated vehicles hover
+    # in a slow wobble (> 0.3 m/s) for minutes; the loop starts after the settle time,
+    # and the log says which speeds it started with
+    args = ["fly", "--out", str(tmp_path), "--policy", "smart_edf", "--episodes", "1"]
+    result = runner.invoke(app, [*args, *sets(8, 8)])
+    assert result.exit_code == 0, result.output
+    doc = json.loads((tmp_path / "flight.json").read_text())
+    events = [e["event"] for e in doc["conditions"]["nominal"]["events"][0]]  # episode 0
+    assert "reposition_not_still" in events and "loop" in events

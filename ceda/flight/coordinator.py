@@ -81,6 +81,7 @@ PACINGS = ("paced", "hold", "fixed")
 SETPOINTS = ("path", "cell")
 RETURN_STACK_M = 2.0  # vertical spacing of the return legs (drone i at altitude + 2 i m)
 REPOSITION_STILL_M_S = 0.3  # the closed loop starts with the vehicles this still
+REPOSITION_SETTLE_S = 15.0  # ... if they get this still within this long after the legs
 TOP_UP_PER_TICK = 2  # the lookahead fills at up to 2 world steps per tick (1 net at 4 Hz)
 START_STEPS = 20  # "after the start": once the vehicles have executed this many world steps
 REPOSITION_SPEED_M_S = 4.0  # the streamed legs to the start cells
@@ -608,6 +609,11 @@ class Coordinator:
         self._event("reposition", cells=start_cells.tolist())
         await self._fly_legs(target)
 
+        # stillness is wanted, not required: after REPOSITION_SETTLE_S a vehicle hovering
+        # in a slow wobble (seen with 8 vehicles in adjacent cells) no longer holds the start
+        settle_end = self.backend.now() + REPOSITION_SETTLE_S
+        wobbling: list[float] = []
+
         def there() -> bool:
             for i in range(self.n):
                 tel = self._tel(i)
@@ -615,12 +621,19 @@ class Coordinator:
                 high = abs(tel.height - self.cfg.altitude(i)) > 0.5
                 # and nearly still: a vehicle still coasting on from the reposition leg
                 # sets off on the world's first moves the wrong way
-                moving = math.hypot(tel.vn, tel.ve) > REPOSITION_STILL_M_S
+                speed = math.hypot(tel.vn, tel.ve)
+                moving = speed > REPOSITION_STILL_M_S
+                if moving and self.backend.now() >= settle_end:
+                    wobbling.append(round(speed, 2))
+                    moving = False
                 if off > self.cfg.reposition_tolerance_m or high or moving:
+                    wobbling.clear()
                     return False
             return True
 
         await self._wait(there, self.cfg.reposition_timeout_s, "reposition to the start cells")
+        if wobbling:
+            self._event("reposition_not_still", speeds_m_s=wobbling)
 
     async def _fly_legs(self, target: np.ndarray) -> None:
         """Stream every vehicle a straight leg to ``target`` (``[N, 2]`` north, east) with a
