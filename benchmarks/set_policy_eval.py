@@ -19,6 +19,7 @@ episodes the committed baseline tables used (``docs/results/suite_hard.json``,
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import multiprocessing as mp
 from pathlib import Path
@@ -59,9 +60,20 @@ def run_job(job: dict[str, Any]) -> list[dict[str, Any]]:
     return run_episodes(policy, cfg, job["episodes"], seed=job["seed"], num_envs=25)
 
 
+@functools.cache
+def policy_name(policy: str) -> str:
+    """A checkpoint by its stem and content (two runs' ``best.pt`` must not share cached
+    episodes), a registered policy by its name."""
+    if not policy.endswith(".pt"):
+        return policy
+    from ceda.experiments.definitions import file_digest
+
+    return f"{Path(policy).stem}-{file_digest(policy)[:12]}"
+
+
 def key(job: dict[str, Any]) -> str:
     abl = "+".join(job["ablate"]) or "none"
-    name = Path(job["policy"]).stem if job["policy"].endswith(".pt") else job["policy"]
+    name = policy_name(job["policy"])
     return f"{job['part']}__{job['scenario']}__{name}__{job['execution']}__{abl}"
 
 
@@ -147,7 +159,7 @@ def assemble(done: dict[str, list[dict]], todo: list[dict], planners: list[str])
 def markdown(result: dict) -> str:
     """The tables of docs/ceda-set.md, from this script's JSON."""
     res = result["results"]
-    name = Path(result["policy"]).stem
+    name = result.get("name", Path(result["policy"]).stem)  # files before the digest: stem
 
     def get(part: str, s: str, ex: str = "centralized", abl: str = "none") -> dict | None:
         return res.get(f"{part}__{s}__{name}__{ex}__{abl}")
@@ -232,6 +244,7 @@ def main() -> None:
     def write() -> None:
         result = {
             "policy": a.policy,
+            "name": policy_name(a.policy),
             "episodes": a.episodes,
             "seed": a.seed,
             "planners": planners,
