@@ -72,6 +72,7 @@ from ceda.flight.conditions import Condition
 from ceda.flight.geometry import GridFrame
 from ceda.flight.pilot import Pilot
 from ceda.flight.reference import GaussianPath, PaceLimits, Pacer
+from ceda.flight.timeouts import within
 from ceda.flight.vehicle import LandedState, MultirotorParams
 from ceda.policies.base import Policy
 
@@ -1099,7 +1100,7 @@ class Coordinator:
 
     async def _best_effort(self, what: str, i: int, coro: Any) -> bool:
         try:
-            await asyncio.wait_for(coro, timeout=5.0)
+            await within(coro, 5.0)
             return True
         except Exception as exc:
             self._event("command_failed", command=what, drone=i, error=f"{exc!r}")

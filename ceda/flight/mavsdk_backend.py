@@ -47,6 +47,7 @@ from typing import Any
 from ceda.errors import CedaError
 from ceda.flight.backends import FlightBackend, FlightError, Telemetry
 from ceda.flight.geometry import GridFrame, VehicleFrame, frames_at_cells, ne_offset_m
+from ceda.flight.timeouts import within
 from ceda.flight.vehicle import LandedState
 
 FRAMES = ("lz", "shared", "home")
@@ -209,11 +210,9 @@ class MavsdkBackend(FlightBackend):
             self._systems.append(system)
             try:
                 # mavsdk_server starts its gRPC server only once it has discovered a vehicle
-                await asyncio.wait_for(
-                    system.connect(system_address=url), timeout=self.connect_timeout_s
-                )
-                await asyncio.wait_for(self._until_connected(system), self.connect_timeout_s)
-            except asyncio.TimeoutError:
+                await within(system.connect(system_address=url), self.connect_timeout_s)
+                await within(self._until_connected(system), self.connect_timeout_s)
+            except TimeoutError:
                 raise FlightError(
                     f"drone {i}: no vehicle on {url} after {self.connect_timeout_s:g} s "
                     "(is PX4 SITL / the test vehicle running and sending there?)"
@@ -221,7 +220,7 @@ class MavsdkBackend(FlightBackend):
             self._start_subscriptions(i, system)
         for system in self._systems:
             with contextlib.suppress(Exception):  # PX4 may keep its own rate: not fatal
-                await asyncio.wait_for(
+                await within(
                     system.telemetry.set_rate_position_velocity_ned(self.telemetry_hz),
                     self.command_timeout_s,
                 )
@@ -357,8 +356,8 @@ class MavsdkBackend(FlightBackend):
 
     async def _call(self, i: int, what: str, coro: Any) -> Any:
         try:
-            return await asyncio.wait_for(coro, timeout=self.command_timeout_s)
-        except asyncio.TimeoutError:
+            return await within(coro, self.command_timeout_s)
+        except TimeoutError:
             raise FlightError(f"drone {i}: {what} not acknowledged") from None
         except Exception as exc:
             if isinstance(exc, FlightError):
@@ -368,11 +367,11 @@ class MavsdkBackend(FlightBackend):
     async def arm(self, i: int) -> tuple[bool, str]:
         action_error = self._mavsdk.action.ActionError
         try:
-            await asyncio.wait_for(self._systems[i].action.arm(), self.command_timeout_s)
+            await within(self._systems[i].action.arm(), self.command_timeout_s)
             return True, "armed"
         except action_error as exc:  # denied until PX4's pre-arm checks pass, and why
             return False, await self._reason(i, exc)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             return False, "arm not acknowledged"
 
     async def takeoff(self, i: int, height: float) -> None:
@@ -394,8 +393,8 @@ class MavsdkBackend(FlightBackend):
             await self._call(i, "offboard setpoint", off.set_position_ned(sp))
             await self.sleep(0.05)
         try:
-            await asyncio.wait_for(off.start(), self.command_timeout_s)
-        except asyncio.TimeoutError:
+            await within(off.start(), self.command_timeout_s)
+        except TimeoutError:
             raise FlightError(f"drone {i}: offboard start not acknowledged") from None
         except Exception as exc:
             raise FlightError(f"drone {i}: offboard rejected ({exc})") from exc
