@@ -29,19 +29,30 @@ class CheckpointError(CedaError):
 
 
 def signature(
-    env: EnvConfig, hidden: tuple[int, ...], dueling: bool, num_actions: int = NUM_ACTIONS
+    env: EnvConfig,
+    hidden: tuple[int, ...],
+    dueling: bool,
+    num_actions: int = NUM_ACTIONS,
+    obs_features: str = "none",
 ) -> dict[str, Any]:
-    """What a network's weights depend on."""
-    return {
+    """What a network's weights depend on (``obs_features`` beyond "none" adds its name
+    and its floats: ceda/agents/features.py)."""
+    from ceda.agents.features import extra_dim
+
+    obs_dim = env.obs_dim + extra_dim(obs_features, env.num_patients)
+    sig = {
         "num_drones": env.num_drones,
         "num_patients": env.num_patients,
         "view_size": env.view_size,
-        "obs_dim": env.obs_dim,
-        "input_dim": env.num_drones * env.obs_dim,
+        "obs_dim": obs_dim,
+        "input_dim": env.num_drones * obs_dim,
         "num_actions": int(num_actions),
         "hidden": [int(h) for h in hidden],
         "dueling": bool(dueling),
     }
+    if obs_features != "none":
+        sig["obs_features"] = obs_features
+    return sig
 
 
 def differences(expected: dict[str, Any], found: dict[str, Any]) -> list[str]:

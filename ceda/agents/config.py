@@ -22,7 +22,7 @@ from ceda.config import (
 from ceda.errors import ConfigError
 
 PRESET_DIR = Path(__file__).with_name("presets")
-PRESETS = ("paper", "improved", "targets")
+PRESETS = ("paper", "improved", "guided", "targets")
 
 
 def _check(name: str, value: float, low: float, high: float = math.inf) -> None:
@@ -71,6 +71,10 @@ class TrainConfig:
     # targets only: a world re-decides when a drone's legal choices change (a patient
     # spawns, is served or expires; a drone lands) and at least every this many steps
     decide_every: int = 25
+    # beyond the paper: what the network reads besides the world's observation
+    # (ceda/agents/features.py): "none" (the paper) or "guidance" (primitive moves only:
+    # the first move toward each active patient and home, and the previous action)
+    obs_features: Literal["none", "guidance"] = "none"
     grad_clip: float = 1.0
     target_update_episodes: int = 10  # K, hard copy every K finished episodes
     # exploration: exponential from eps_start to eps_end over eps_fraction of the episodes
@@ -136,6 +140,14 @@ class TrainConfig:
                 "mask_actions = true applies to action_space = primitive only "
                 "(target choices are always masked to active patients)"
             )
+        if self.obs_features not in ("none", "guidance"):
+            raise ConfigError(
+                f"obs_features = {self.obs_features!r} is unknown: choose none or guidance"
+            )
+        if self.obs_features != "none" and self.action_space != "primitive":
+            raise ConfigError(
+                f"obs_features = {self.obs_features} applies to action_space = primitive only"
+            )
         if not self.hidden or any(isinstance(h, bool) or h < 1 for h in self.hidden):
             raise ConfigError(f"hidden = {self.hidden!r} must be a list of sizes >= 1")
         if self.batch_size > self.buffer_size:
@@ -144,6 +156,13 @@ class TrainConfig:
             )
         if not isinstance(self.env, EnvConfig):
             raise ConfigError(f"env must be an EnvConfig, got {type(self.env).__name__}")
+
+    @property
+    def obs_dim(self) -> int:
+        """Floats the network reads per drone: the world's observation and the extras."""
+        from ceda.agents.features import extra_dim
+
+        return self.env.obs_dim + extra_dim(self.obs_features, self.env.num_patients)
 
     def to_dict(self) -> dict[str, Any]:
         return to_dict(self)

@@ -21,6 +21,7 @@ import torch
 from ceda import rng as crng
 from ceda.agents.actions import ACTION_SPACES, DecisionClock, make_action_space, num_outputs
 from ceda.agents.checkpoint import check_signature, load_checkpoint, signature
+from ceda.agents.features import GuidanceFeatures, extra_dim, make_features
 from ceda.agents.masking import masked
 from ceda.agents.network import QNetwork
 from ceda.config import EnvConfig
@@ -66,6 +67,7 @@ class CedaPolicy:
         mask_actions: bool = False,
         action_space: str = "primitive",
         decide_every: int = 25,
+        obs_features: str = "none",
     ) -> None:
         if execution not in EXECUTIONS:
             raise CedaError(f"execution {execution!r} is unknown: choose one of {EXECUTIONS}")
@@ -82,6 +84,8 @@ class CedaPolicy:
             )
         self.mask_actions = mask_actions
         self.action_space = action_space
+        self.obs_features = obs_features
+        self._features: GuidanceFeatures | None = None  # built on the first reset
         self._space: Any = None  # built on the first reset (it needs the layout)
         # target choices are held between events, as in training (DecisionClock)
         self._clock = DecisionClock(decide_every) if action_space == "targets" else None
@@ -102,9 +106,10 @@ class CedaPolicy:
         data = load_checkpoint(path)
         sig = data["signature"]
         space = str(data["config"].get("action_space", "primitive"))
+        features = str(data["config"].get("obs_features", "none"))
         if env_config is not None:
             outputs = num_outputs(space, env_config.num_patients)
-            expected = signature(env_config, sig["hidden"], sig["dueling"], outputs)
+            expected = signature(env_config, sig["hidden"], sig["dueling"], outputs, features)
             check_signature(data, expected, path)
         net = QNetwork(sig["input_dim"], sig["hidden"], sig["num_actions"], sig["dueling"])
         try:
@@ -122,6 +127,7 @@ class CedaPolicy:
             mask_actions=mask,
             action_space=space,
             decide_every=every,
+            obs_features=features,
         )
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
@@ -130,11 +136,17 @@ class CedaPolicy:
         self._space.reset(env, worlds)
         if self._clock is not None:
             self._clock.reset(worlds)
+        if self._features is None:
+            self._features = make_features(self.obs_features, env.cfg.num_patients)
+        if self._features is not None:
+            self._features.reset(env, worlds)
         if self.ablate:
-            self._mask = ObservationLayout.from_config(env.cfg).mask(*self.ablate)
+            mask = ObservationLayout.from_config(env.cfg).mask(*self.ablate)
+            extra = extra_dim(self.obs_features, env.cfg.num_patients)
+            self._mask = np.concatenate([mask, np.ones(extra, mask.dtype)])  # extras kept
         if self.execution != "decentralized":
             return
-        obs = env.observations
+        obs = self._read(env.observations, env)
         b, n, _ = obs.shape
         if self._seen is None or self._seen.shape[0] != b or worlds is None:
             self._seen = np.repeat(obs[:, None, :, :], n, axis=1)
@@ -153,6 +165,10 @@ class CedaPolicy:
         fresh = np.broadcast_to(obs[:, None, :, :], self._seen.shape)
         self._seen = np.where(delivered[..., None], fresh, self._seen)
         return self._seen
+
+    def _read(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
+        """What the network reads: the world's observations and the features' extras."""
+        return obs if self._features is None else self._features.augment(obs, env)
 
     def joint(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
         """Each drone's network input, ``float32[B, N, N·D]``."""
@@ -175,15 +191,18 @@ class CedaPolicy:
         """The world's moves for the network's choices (identity for primitive moves)."""
         if self._space is None:
             self.reset(env)
-        return self._space.to_moves(choice, env)
+        moves = self._space.to_moves(choice, env)
+        if self._features is not None:
+            self._features.record(moves)
+        return moves
 
     def decide(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
         """The network's (ε-)greedy choices over the legal ones, ``int64[B, N]``."""
-        x = self.joint(obs, env)
-        with torch.no_grad():
-            q = self.net(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)))
         if self._space is None:
             self.reset(env)
+        x = self.joint(self._read(obs, env), env)
+        with torch.no_grad():
+            q = self.net(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)))
         # legality from the true own observation, never a stale one
         legal = self._space.legal(obs)
         if legal is not None:

@@ -43,6 +43,7 @@ from ceda.agents.checkpoint import (
 )
 from ceda.agents.config import TrainConfig
 from ceda.agents.dqn import update
+from ceda.agents.features import make_features
 from ceda.agents.masking import masked
 from ceda.agents.network import QNetwork
 from ceda.agents.policy import CedaPolicy
@@ -93,7 +94,7 @@ def training_progress(cfg: TrainConfig, c: Counters) -> float:
 
 
 def build_network(cfg: TrainConfig) -> QNetwork:
-    return QNetwork(cfg.env.num_drones * cfg.env.obs_dim, cfg.hidden, outputs(cfg), cfg.dueling)
+    return QNetwork(cfg.env.num_drones * cfg.obs_dim, cfg.hidden, outputs(cfg), cfg.dueling)
 
 
 def outputs(cfg: TrainConfig) -> int:
@@ -101,7 +102,7 @@ def outputs(cfg: TrainConfig) -> int:
 
 
 def run_signature(cfg: TrainConfig) -> dict[str, Any]:
-    return signature(cfg.env, cfg.hidden, cfg.dueling, outputs(cfg))
+    return signature(cfg.env, cfg.hidden, cfg.dueling, outputs(cfg), cfg.obs_features)
 
 
 def train(
@@ -159,7 +160,7 @@ class Learner:
         self.target.load_state_dict(self.online.state_dict())
         # fused Adam: 9–11 % faster per update on this CPU (benchmarks/learner_micro.py)
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr, fused=True)
-        self.buffer = JointReplayBuffer(cfg.buffer_size, cfg.env.num_drones, cfg.env.obs_dim)
+        self.buffer = JointReplayBuffer(cfg.buffer_size, cfg.env.num_drones, cfg.obs_dim)
         self.c = Counters()
         self.losses: deque[float] = deque(maxlen=1000)
         self.qs: deque[float] = deque(maxlen=1000)
@@ -238,7 +239,7 @@ class Worlds:
     turns the network's choices into moves and the steps into replay transitions."""
 
     def __init__(self, cfg: TrainConfig, c: Counters) -> None:
-        b, n, d = cfg.num_envs, cfg.env.num_drones, cfg.env.obs_dim
+        b, n, d = cfg.num_envs, cfg.env.num_drones, cfg.obs_dim
         self.cfg = cfg
         self.space = make_action_space(cfg.action_space, cfg.env, cfg.mask_actions)
         # target choices are held between events and learned over the steps they were
@@ -253,7 +254,8 @@ class Worlds:
         self.episode_of = np.arange(c.next_episode, c.next_episode + b)
         c.next_episode += b
         seeds = [train_seed(cfg, int(e)) for e in self.episode_of]
-        self.obs = self.env.reset_worlds(list(range(b)), seeds)
+        self.features = make_features(cfg.obs_features, cfg.env.num_patients)
+        self.obs = self._read(self.env.reset_worlds(list(range(b)), seeds))
         self.space.reset(self.env)
         self.hold = ExplorationHold(b, n, cfg.explore_hold)
         self.reward = np.zeros((b, n), np.float64)  # this episode's so far, per drone
@@ -291,7 +293,11 @@ class Worlds:
         """Step every world and fold the joint transitions into the buffer."""
         cfg, env = self.cfg, self.env
         active = ~env.state.landed if cfg.mask_landed else np.ones(actions.shape, bool)
-        res = env.step(self.space.to_moves(actions, env))
+        moves = self.space.to_moves(actions, env)
+        res = env.step(moves)
+        if self.features is not None:
+            self.features.record(moves)
+            res = res._replace(obs=self._read(res.obs))
         terminated, ended = res.terminated, res.terminated | res.truncated
         done = terminated[:, None] | (env.state.landed & cfg.mask_landed)  # no bootstrap
         step = (self.obs, actions, res.reward, res.obs, done, active, terminated, ended)
@@ -307,6 +313,10 @@ class Worlds:
         self.obs = res.obs
         return res
 
+    def _read(self, obs: np.ndarray) -> np.ndarray:
+        """What the network reads: the world's observations and the features' extras."""
+        return obs if self.features is None else self.features.augment(obs, self.env)
+
     def restart(self, finished: np.ndarray, c: Counters) -> None:
         """Finished worlds start the next episode ids."""
         if not finished.size:
@@ -317,7 +327,10 @@ class Worlds:
         self.episode_of[finished] = np.arange(c.next_episode, c.next_episode + finished.size)
         c.next_episode += finished.size
         seeds = [train_seed(self.cfg, int(e)) for e in self.episode_of[finished]]
-        self.obs = self.env.reset_worlds(finished.tolist(), seeds)
+        obs = self.env.reset_worlds(finished.tolist(), seeds)
+        if self.features is not None:
+            self.features.reset(self.env, finished)
+        self.obs = self._read(obs)  # the other worlds' extras are recomputed unchanged
         self.space.reset(self.env, finished)
         self.hold.left[finished] = 0
         if self.clock is not None:
@@ -445,6 +458,7 @@ def evaluate_greedy(net: QNetwork, cfg: TrainConfig) -> dict[str, dict[str, floa
         mask_actions=cfg.mask_actions,
         action_space=cfg.action_space,
         decide_every=cfg.decide_every,
+        obs_features=cfg.obs_features,
     )
     records = run_episodes(
         policy, cfg.env, cfg.eval_episodes, seed=cfg.eval_seed, num_envs=min(8, cfg.eval_episodes)

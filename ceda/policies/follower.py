@@ -440,16 +440,7 @@ class BatchedFollower:
         hazard-aware path to each drone's target (``slot`` in the field store, ``cell``
         flat; LAND on arrival), hovering by the own zone where ``hover`` (the target is
         then the own zone), then giving way."""
-        b, n = here.shape
-        act = np.full((b, n), _LAND, np.int64)
-        fly = ~hover & (here != cell)
-        if fly.any():
-            wi, di = np.nonzero(fly)
-            cells = nbr[wi, di]  # [K, 4]
-            total = self.enter[wi[:, None], cells] + self.values("steps", wi, slot[wi, di], cells)
-            move = np.argmin(total, axis=1)
-            ok = np.isfinite(total[np.arange(len(wi)), move])
-            act[wi, di] = np.where(ok, move, _LAND)
+        act = self.first_moves(here, slot, cell, nbr, ~hover)
         away = hover & (here != cell)
         if away.any():
             wi, di = np.nonzero(away)
@@ -459,6 +450,30 @@ class BatchedFollower:
         if home.any():  # step off the zone onto a cell no other drone is on, then back
             act = self.step_off(here, home, act, nbr)
         return self._give_way(here, slot, act, airborne, nbr)
+
+    def first_moves(
+        self,
+        here: np.ndarray,
+        slot: np.ndarray,
+        cell: np.ndarray,
+        nbr: np.ndarray,
+        where: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """``int64[B, N]``: the first move of the hazard-aware shortest path from ``here``
+        to the target of field ``slot`` at flat ``cell``, for the drones ``where`` (all
+        when None); LAND where the drone is on the cell, the target is unreachable, or
+        the drone is not in ``where``."""
+        b, n = here.shape
+        act = np.full((b, n), _LAND, np.int64)
+        fly = here != cell if where is None else where & (here != cell)
+        if fly.any():
+            wi, di = np.nonzero(fly)
+            cells = nbr[wi, di]  # [K, 4]
+            total = self.enter[wi[:, None], cells] + self.values("steps", wi, slot[wi, di], cells)
+            move = np.argmin(total, axis=1)
+            ok = np.isfinite(total[np.arange(len(wi)), move])
+            act[wi, di] = np.where(ok, move, _LAND)
+        return act
 
     def step_off(
         self, here: np.ndarray, where: np.ndarray, act: np.ndarray, nbr: np.ndarray
