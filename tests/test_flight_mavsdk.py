@@ -7,6 +7,7 @@ import asyncio
 import math
 import os
 import signal
+import shutil
 import socket
 import subprocess
 import sys
@@ -384,3 +385,40 @@ def test_no_vehicle_is_a_clear_error_and_leaves_no_server(tmp_path):
             )
         )
     assert backend._systems == []  # closed: its mavsdk_server was stopped
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("setpriv") is None, reason="needs util-linux setpriv (Linux)")
+def test_a_killed_ceda_fly_leaves_no_mavsdk_server_behind(tmp_path):
+    """SIGKILL runs no cleanup in ceda: the servers must go with it (parent-death signal),
+    or they keep the gRPC ports and the vehicles' links of the next run."""
+    r = Rig()
+    grpc = _free_port(socket.SOCK_STREAM)
+    cmd = [
+        sys.executable, "-m", "ceda.cli.main", "fly", "--backend", "mavsdk",
+        "--url", f"udpin://0.0.0.0:{r.ports[0]}", "--url", f"udpin://0.0.0.0:{r.ports[1]}",
+        "--grpc-port", str(grpc), "--speed-factor", str(SPEED), "--episodes", "1",
+        "--altitude", "2.5", "--policy", "smart_edf", "--quiet", "--out", str(tmp_path),
+    ]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    try:
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and len(_servers_on([grpc, grpc + 1])) < 2:
+            assert proc.poll() is None
+            time.sleep(0.1)
+        assert len(_servers_on([grpc, grpc + 1])) == 2, "mavsdk_server not running"
+        proc.kill()  # SIGKILL: no atexit, no finally
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and _servers_on([grpc, grpc + 1]):
+            time.sleep(0.1)
+        left = _servers_on([grpc, grpc + 1])
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for pid in _servers_on([grpc, grpc + 1]):
+            os.kill(pid, signal.SIGKILL)
+        r.close()
+    assert not left, f"mavsdk_server outlived a killed ceda: pids {left}"

@@ -36,7 +36,9 @@ from __future__ import annotations
 import asyncio
 import atexit
 import contextlib
+import shutil
 import subprocess
+import sys
 import time
 import warnings
 from collections import deque
@@ -90,9 +92,15 @@ def server_binary(mavsdk: Any) -> Path:
 
 def start_server(binary: Path, grpc_port: int, url: str) -> subprocess.Popen[bytes]:
     """``mavsdk_server -p PORT URL`` in a session (and so a process group) of its own: a
-    terminal's SIGINT to ceda's group does not reach it."""
+    terminal's SIGINT to ceda's group does not reach it. On Linux it also gets SIGTERM
+    when ceda dies without cleaning up (SIGKILL, a crash): util-linux ``setpriv
+    --pdeathsig`` sets it and then becomes the server (exec), so no server outlives ceda."""
+    argv = [str(binary), "-p", str(grpc_port), url]
+    setpriv = shutil.which("setpriv") if sys.platform.startswith("linux") else None
+    if setpriv is not None:
+        argv = [setpriv, "--pdeathsig", "TERM", "--", *argv]
     proc = subprocess.Popen(
-        [str(binary), "-p", str(grpc_port), url],
+        argv,
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
