@@ -6,8 +6,8 @@ from __future__ import annotations
 import asyncio
 import math
 import os
-import signal
 import shutil
+import signal
 import socket
 import subprocess
 import sys
