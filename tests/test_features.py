@@ -159,3 +159,55 @@ def test_obs_features_errors_name_the_field():
         TrainConfig(obs_features="route")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="obs_features = guidance applies to action_space"):
         TrainConfig(obs_features="guidance", action_space="targets")
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_give_way_mask_rules_out_collisions_of_two_drones(seed):
+    """Any choice among the legal actions, move failures in wind and low signal included:
+    two drones never collide, and numpy and torch masks agree."""
+    import torch
+
+    from ceda.agents.actions import make_action_space
+
+    cfg = quiet_config(
+        width=8,
+        height=8,
+        landing_zones=((0, 0), (7, 7)),
+        num_obstacles=10,
+        num_wind_zones=2,
+        num_signal_zones=2,
+        p_wind=0.5,
+    )
+    space = make_action_space("primitive", cfg, mask_actions=True, give_way=True)
+    env = VecDroneDeliveryEnv(4, cfg, seed=seed)
+    rng = np.random.default_rng(seed)
+    for _ in range(150):
+        obs = env.observations
+        legal = space.legal(obs)
+        torch_legal = space.legal_torch(torch.from_numpy(obs))
+        np.testing.assert_array_equal(legal, torch_legal.numpy())
+        assert legal.any(-1).all()
+        choice = np.where(legal, rng.random(legal.shape), -1.0).argmax(-1)
+        env.step(choice)
+    assert env.state.drone_collisions.sum() == 0
+    assert env.state.obstacle_collisions.sum() == 0
+
+
+def test_without_give_way_random_legal_moves_do_collide():
+    """The same walk with the obstacle mask only: the rule above is what prevents them."""
+    from ceda.agents.actions import make_action_space
+
+    cfg = quiet_config(width=6, height=6, landing_zones=((0, 0), (5, 5)), num_obstacles=4)
+    space = make_action_space("primitive", cfg, mask_actions=True)
+    env = VecDroneDeliveryEnv(4, cfg, seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        legal = space.legal(env.observations)
+        env.step(np.where(legal, rng.random(legal.shape), -1.0).argmax(-1))
+    assert env.state.drone_collisions.sum() > 0
+
+
+def test_give_way_needs_the_mask():
+    with pytest.raises(ConfigError, match="give_way = true needs mask_actions = true"):
+        TrainConfig(give_way=True)

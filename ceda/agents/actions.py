@@ -33,7 +33,13 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 import torch
 
-from ceda.agents.masking import legal_actions, legal_actions_torch, neighbour_slots
+from ceda.agents.masking import (
+    give_way,
+    give_way_torch,
+    legal_actions,
+    legal_actions_torch,
+    neighbour_slots,
+)
 from ceda.config import EnvConfig
 from ceda.env.observation import ObservationLayout
 from ceda.env.types import NUM_ACTIONS, PatientStatus
@@ -64,16 +70,29 @@ class ActionSpace(Protocol):
 class PrimitiveActions:
     """The paper's five actions, optionally masked by the own observation."""
 
-    def __init__(self, layout: ObservationLayout, mask: bool = False) -> None:
+    def __init__(
+        self,
+        layout: ObservationLayout,
+        mask: bool = False,
+        give_way: tuple[int, int] | None = None,
+    ) -> None:
+        """``give_way``: the grid's ``(width, height)`` to add the give-way rule
+        (:func:`ceda.agents.masking.give_way`; needs ``mask``), or None."""
         self.n = NUM_ACTIONS
-        self.layout, self.mask = layout, mask
+        self.layout, self.mask, self.give_way = layout, mask, give_way
         self._slots = torch.from_numpy(neighbour_slots(layout))
 
     def legal(self, obs: np.ndarray) -> np.ndarray | None:
-        return legal_actions(obs, self.layout) if self.mask else None
+        if not self.mask:
+            return None
+        legal = legal_actions(obs, self.layout)
+        return legal if self.give_way is None else give_way(legal, obs, *self.give_way)
 
     def legal_torch(self, obs: torch.Tensor) -> torch.Tensor | None:
-        return legal_actions_torch(obs, self._slots) if self.mask else None
+        if not self.mask:
+            return None
+        legal = legal_actions_torch(obs, self._slots)
+        return legal if self.give_way is None else give_way_torch(legal, obs, *self.give_way)
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         pass
@@ -168,11 +187,11 @@ def checked_choices(kind: str, choice: np.ndarray, shape: tuple[int, ...], n: in
 
 
 def make_action_space(
-    name: str, env: EnvConfig, mask_actions: bool = False
+    name: str, env: EnvConfig, mask_actions: bool = False, give_way: bool = False
 ) -> PrimitiveActions | TargetActions:
     layout = ObservationLayout.from_config(env)
     if name == "primitive":
-        return PrimitiveActions(layout, mask_actions)
+        return PrimitiveActions(layout, mask_actions, (env.width, env.height) if give_way else None)
     if name == "targets":
         return TargetActions(layout, env.low_battery / env.battery_capacity)
     raise CedaError(f"action_space {name!r} is unknown: choose one of {', '.join(ACTION_SPACES)}")

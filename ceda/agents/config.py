@@ -64,6 +64,9 @@ class TrainConfig:
     # beyond the paper: never choose (or bootstrap through) a move the drone's own obstacle
     # view shows blocked, or LAND away from its landing zone (ceda/agents/masking.py)
     mask_actions: bool = False
+    # beyond the paper, with mask_actions: no move onto the nearest drone's cell, and every
+    # drone but drone 0 keeps out of the cells next to it (ceda/agents/masking.py)
+    give_way: bool = False
     # what the network's outputs mean (ceda/agents/actions.py): "primitive" moves (the
     # paper) or "targets" (a patient slot, wait at home, land; flown by the baselines'
     # hazard-aware path follower), beyond the paper
@@ -140,6 +143,8 @@ class TrainConfig:
                 "mask_actions = true applies to action_space = primitive only "
                 "(target choices are always masked to active patients)"
             )
+        if self.give_way and not self.mask_actions:
+            raise ConfigError("give_way = true needs mask_actions = true (it is part of the mask)")
         if self.obs_features not in ("none", "guidance"):
             raise ConfigError(
                 f"obs_features = {self.obs_features!r} is unknown: choose none or guidance"

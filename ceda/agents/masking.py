@@ -5,6 +5,19 @@ blocked (an obstacle or off the grid: a sure collision), and ``LAND`` is illegal
 from the drone's own landing zone (a sure invalid landing). Masking them takes the
 sure penalties out of exploration and out of the TD target's max; the paper's agent has
 no mask (``TrainConfig.mask_actions = False``).
+
+``give_way`` (``TrainConfig.give_way``, the ``guided`` preset) adds a rule that makes
+drone-drone collisions impossible for two drones, from the own observation alone (the
+nearest drone's offset, agent features ``dx/W, dy/H``): no drone moves onto the nearest
+drone's cell, and every drone but drone 0 also keeps out of the cells next to it. Two
+drones collide only by ending in one cell or swapping (SPEC §2, step 4); the first needs a
+cell next to both, which only drone 0 may enter, the second needs a move onto the other's
+cell. Where the rule leaves no legal action, only "not onto its cell" is kept (and then
+only the obstacle mask). With more drones the observation shows only the nearest one, so
+the rule lowers collisions without ruling them out. Measured reason (docs/training.md,
+"The guided preset"): a greedy primitive-move network replays the same conflict step after
+step (both drones stay, see the same inputs, choose the same moves), 31 collisions per
+episode on validation seeds, 163 of 178 of them two drones stepping into one cell.
 """
 
 from __future__ import annotations
@@ -51,3 +64,42 @@ def masked(q: torch.Tensor, legal: torch.Tensor) -> torch.Tensor:
     """Q-values with illegal actions at -inf (at least one action is always legal: every
     free cell is 4-connected to the landing zones)."""
     return q.masked_fill(~legal, float("-inf"))
+
+
+_MOVES = np.array([[0, 1], [0, -1], [-1, 0], [1, 0]], dtype=np.int64)  # UP DOWN LEFT RIGHT
+
+
+def give_way(legal: np.ndarray, obs: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``legal`` (``bool[..., N, 5]``) with the give-way rule applied; ``obs``
+    ``[..., N, D]`` (the drone axis is the one before the features)."""
+    n = obs.shape[-2]
+    if n < 2:
+        return legal
+    i = AGENT_FEATURES.index("partner_dx")
+    dx = np.rint(obs[..., i] * width).astype(np.int64)
+    dy = np.rint(obs[..., i + 1] * height).astype(np.int64)
+    dist = np.abs(_MOVES[:, 0] - dx[..., None]) + np.abs(_MOVES[:, 1] - dy[..., None])
+    keep_out = np.where(np.arange(n) > 0, 1, 0)[:, None]  # [N, 1]: drone 0 only not onto
+    strict, relaxed = legal.copy(), legal.copy()
+    strict[..., :4] &= dist > keep_out
+    relaxed[..., :4] &= dist > 0
+    pick = np.where(strict.any(-1, keepdims=True), strict, relaxed)
+    return np.where(pick.any(-1, keepdims=True), pick, legal)
+
+
+def give_way_torch(legal: torch.Tensor, obs: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    """:func:`give_way` on tensors."""
+    n = obs.shape[-2]
+    if n < 2:
+        return legal
+    i = AGENT_FEATURES.index("partner_dx")
+    dx = torch.round(obs[..., i] * width).long()
+    dy = torch.round(obs[..., i + 1] * height).long()
+    moves = torch.from_numpy(_MOVES)
+    dist = (moves[:, 0] - dx[..., None]).abs() + (moves[:, 1] - dy[..., None]).abs()
+    keep_out = (torch.arange(n) > 0).long()[:, None]
+    ok_strict = torch.cat([dist > keep_out, torch.ones_like(dist[..., :1], dtype=torch.bool)], -1)
+    ok_relaxed = torch.cat([dist > 0, torch.ones_like(dist[..., :1], dtype=torch.bool)], -1)
+    strict, relaxed = legal & ok_strict, legal & ok_relaxed
+    pick = torch.where(strict.any(-1, keepdim=True), strict, relaxed)
+    return torch.where(pick.any(-1, keepdim=True), pick, legal)

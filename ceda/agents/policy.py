@@ -65,6 +65,7 @@ class CedaPolicy:
         seed: int = 0,
         name: str = "ceda",
         mask_actions: bool = False,
+        give_way: bool = False,
         action_space: str = "primitive",
         decide_every: int = 25,
         obs_features: str = "none",
@@ -83,6 +84,7 @@ class CedaPolicy:
                 f"action_space {action_space!r} is unknown: choose one of {ACTION_SPACES}"
             )
         self.mask_actions = mask_actions
+        self.give_way = give_way
         self.action_space = action_space
         self.obs_features = obs_features
         self._features: GuidanceFeatures | None = None  # built on the first reset
@@ -118,6 +120,7 @@ class CedaPolicy:
             raise CedaError(f"checkpoint {str(path)!r}: weights do not fit: {exc}") from None
         label = Path(path).parent.name or Path(path).stem
         mask = bool(data["config"].get("mask_actions", False))
+        yields = bool(data["config"].get("give_way", False))
         every = int(data["config"].get("decide_every", 25))
         return cls(
             net,
@@ -125,6 +128,7 @@ class CedaPolicy:
             ablate,
             name=f"ceda[{label}:{execution}]",
             mask_actions=mask,
+            give_way=yields,
             action_space=space,
             decide_every=every,
             obs_features=features,
@@ -132,7 +136,9 @@ class CedaPolicy:
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         if self._space is None:
-            self._space = make_action_space(self.action_space, env.cfg, self.mask_actions)
+            self._space = make_action_space(
+                self.action_space, env.cfg, self.mask_actions, self.give_way
+            )
         self._space.reset(env, worlds)
         if self._clock is not None:
             self._clock.reset(worlds)

@@ -241,7 +241,7 @@ class Worlds:
     def __init__(self, cfg: TrainConfig, c: Counters) -> None:
         b, n, d = cfg.num_envs, cfg.env.num_drones, cfg.obs_dim
         self.cfg = cfg
-        self.space = make_action_space(cfg.action_space, cfg.env, cfg.mask_actions)
+        self.space = make_action_space(cfg.action_space, cfg.env, cfg.mask_actions, cfg.give_way)
         # target choices are held between events and learned over the steps they were
         # held (ceda/agents/actions.py DecisionClock); primitive moves are decided every step
         self.clock = DecisionClock(cfg.decide_every) if cfg.action_space == "targets" else None
@@ -456,6 +456,7 @@ def evaluate_greedy(net: QNetwork, cfg: TrainConfig) -> dict[str, dict[str, floa
     policy = CedaPolicy(
         copy.deepcopy(net),
         mask_actions=cfg.mask_actions,
+        give_way=cfg.give_way,
         action_space=cfg.action_space,
         decide_every=cfg.decide_every,
         obs_features=cfg.obs_features,

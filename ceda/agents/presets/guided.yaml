@@ -24,6 +24,7 @@ double_dqn: true
 n_step: 1
 mask_landed: true
 mask_actions: true         # never a move into a seen obstacle, never LAND off the zone
+give_way: true             # no move onto the nearest drone, drones 1.. keep a cell away
 obs_features: guidance
 grad_clip: 1.0
 target_update_episodes: 10
