@@ -21,6 +21,7 @@ import argparse
 import asyncio
 import itertools
 import json
+import math
 import sys
 import time
 from collections import Counter
@@ -116,6 +117,47 @@ def start_gap(speed: float, tick_s: float = 0.25) -> float:
         t += tick_s
         worst = max(worst, speed * t - v.n)
     return worst
+
+
+def held_in_wind(
+    push: float, gust_std: float, seconds: float, seed: int = 0, spike: float = 0.0
+) -> dict[str, float]:
+    """The calibrated model holding a position setpoint (as a held drone does) in the
+    kinematic backend's wind: a steady ``push`` (m/s², one direction) plus the backend's
+    Ornstein–Uhlenbeck gusts of ``gust_std`` per axis, for ``seconds``. With ``spike``, one
+    setpoint 1 s in carries that much acceleration feed-forward for 0.06 s (what the paced
+    world's pace cap used to send). How far it is pushed off, and its velocity integrator."""
+    from ceda.flight.backends import WindModel
+    from ceda.flight.vehicle import SimMultirotor
+
+    rng = np.random.default_rng(seed)
+    v = SimMultirotor()
+    v.place(0.0, 0.0, 5.0)
+    hold = (0.0, 0.0, v.ground_down - 5.0)
+    v.set_offboard_setpoint(hold)
+    tau, h = WindModel().gust_tau_s, v.p.dt
+    gust = rng.normal(0.0, gust_std, 2)
+    way = np.array([math.cos(0.7), math.sin(0.7)])
+    off, integ = [], []
+    for k in range(int(seconds / h)):
+        decay = math.exp(-h / tau)
+        gust = gust * decay + rng.standard_normal(2) * gust_std * math.sqrt(1 - decay * decay)
+        if spike and k == int(1.0 / h):
+            v.set_offboard_setpoint(hold, acc=(0.0, -spike))
+        elif spike and k == int(1.0 / h) + 3:
+            v.set_offboard_setpoint(hold)
+        d = push * way + gust
+        v.step(h, (float(d[0]), float(d[1])))
+        v.refresh_offboard_setpoint()
+        off.append(math.hypot(v.n, v.e))
+        integ.append(math.hypot(v._in, v._ie))
+    o = np.array(off)
+    return {
+        "mean_m": round(float(o.mean()), 3),
+        "p99_m": round(float(np.percentile(o, 99)), 3),
+        "max_m": round(float(o.max()), 3),
+        "integrator_max_m_s2": round(float(max(integ)), 3),
+    }
 
 
 def path_surprises(conditions: list[str], seeds: list[int], policy: str) -> dict[str, Any]:
@@ -222,6 +264,7 @@ def fly(overrides: dict[str, Any], condition: str, seeds: list[int], policy: str
     coord = Coordinator(backend, pol, cfg, cond, fc)
     means, maxes, held, samples, causes = [], [], [], [], Counter()
     late = []  # the largest error once the world has taken START_STEPS steps
+    early = []  # ... and before
     checks = {"vehicles_landed": [], "collisions": 0, "aborted": 0, "eta": []}
     why: Counter[str] = Counter()
     ticks = 0
@@ -233,8 +276,11 @@ def fly(overrides: dict[str, Any], condition: str, seeds: list[int], policy: str
         held.append(log.wait_ticks / max(1, log.ticks))
         err = log.error_array()
         samples.append(err[np.isfinite(err)])
-        after = err[log.arrays()["env_step"] >= START_STEPS]
+        steps = log.arrays()["env_step"]
+        after = err[steps >= START_STEPS]
         late.append(float(np.nanmax(after)) if np.isfinite(after).any() else 0.0)
+        first = err[steps < START_STEPS]
+        early.append(float(np.nanmax(first)) if np.isfinite(first).any() else 0.0)
         causes += excursion_causes(log)
         why.update(log.held_why)
         ticks += log.ticks
@@ -248,6 +294,7 @@ def fly(overrides: dict[str, Any], condition: str, seeds: list[int], policy: str
         "tracking_max_m": float(np.max(maxes)),
         "tracking_p99_m": float(np.percentile(pooled, 99)),
         "tracking_max_after_start_m": float(np.max(late)),
+        "tracking_max_start_m": float(np.max(early)),
         "excursions_over_3m": int((pooled > EXCURSION_M).sum()),
         "held": float(np.mean(held)),
         "held_why": {k: round(v / ticks, 4) for k, v in sorted(why.items())},
@@ -260,6 +307,7 @@ def fly(overrides: dict[str, Any], condition: str, seeds: list[int], policy: str
             "seed": seeds,
             "tracking_mean_m": [round(x, 3) for x in means],
             "tracking_max_m": [round(x, 3) for x in maxes],
+            "tracking_max_start_m": [round(x, 3) for x in early],
             "held": [round(x, 3) for x in held],
         },
     }
@@ -274,6 +322,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--stops", action="store_true", help="Also measure stopping overshoots.")
     ap.add_argument("--surprises", action="store_true", help="Also count path changes.")
+    ap.add_argument(
+        "--hold", action="store_true", help="Also measure a held vehicle's drift in the wind."
+    )
     ap.add_argument(
         "--reaction-delays",
         default=None,
@@ -299,6 +350,16 @@ def main(argv: list[str] | None = None) -> None:
             }
             print(f"{speed:g} m/s: {rows[f'{speed:g}']}")
         doc["surprises"] = rows
+    if args.hold:
+        wind = {
+            "push_1.5_step_20s": held_in_wind(1.5, 0.0, 20.0),
+            "push_3.0_step_20s": held_in_wind(3.0, 0.0, 20.0),
+            "push_1.5_gusts_1.0_2000s": held_in_wind(1.5, 1.0, 2000.0, seed=1),
+            "no_wind_ff_spike_529_10s": held_in_wind(0.0, 0.0, 10.0, spike=529.0),
+        }
+        for k, v in wind.items():
+            print(f"held in wind: {k}: {v}")
+        doc["held_in_wind"] = wind
     if args.surprises:
         doc["path_surprises"] = {
             "conditions": args.conditions.split(","),
@@ -317,7 +378,7 @@ def main(argv: list[str] | None = None) -> None:
                 "seeds": seeds,
                 "delays": reaction_delay(ks, seeds, args.policy, cond),
             }
-    if args.out is not None and (args.stops or args.surprises or args.reaction_delays):
+    if args.out is not None and (args.stops or args.surprises or args.reaction_delays or args.hold):
         write_text_atomic(args.out, json.dumps(doc, indent=1) + "\n")
     for spec in args.candidate:
         name, _, text = spec.partition("=")

@@ -27,7 +27,7 @@ from ceda.flight import (
     parse_condition,
 )
 from ceda.flight.conditions import HIGH_HAZARD_OVERRIDES
-from ceda.flight.geometry import latlon_at, ne_offset_m
+from ceda.flight.geometry import latlon_at, ne_offset_m, run_up_lengths, segment_distance
 from ceda.flight.vehicle import (
     ARM_DENIED_HEALTH,
     FlightMode,
@@ -579,3 +579,73 @@ def test_the_loop_starts_with_the_vehicles_nearly_still_on_their_start_cells():
     log = asyncio.run(co.run_episode(0))
     assert log.aborted is None
     assert max(seen["speed"]) < 0.35 and max(seen["off"]) < 0.6
+
+
+def test_segment_distance():
+    p = np.array
+    assert segment_distance(p([0, 0]), p([4, 0]), p([2, -1]), p([2, 1])) == 0.0  # crossing
+    assert segment_distance(p([0, 0]), p([4, 0]), p([0, 2]), p([4, 2])) == pytest.approx(2.0)
+    assert segment_distance(p([0, 0]), p([4, 0]), p([6, 1]), p([6, 1])) == pytest.approx(
+        math.hypot(2, 1)
+    )  # a point
+
+
+def test_run_up_lengths_keep_to_free_cells_and_clear_of_each_other():
+    free = np.ones((20, 20), dtype=bool)
+    want = 6.5
+    args = (want, 2.0, 2.0)
+    # free and apart: both full; a drone the world does not move first stands
+    ln, kinds = run_up_lengths(
+        free, np.array([[10, 10], [15, 3]]), np.array([[1, 0], [0, 0]]), *args
+    )
+    assert kinds == ["full", "standing"] and ln.tolist() == [want, 0.0]
+    # an obstacle 3 cells back: the longest free straight run-up (2 cells); the grid's edge
+    blocked = free.copy()
+    blocked[10, 7] = False  # [y, x]
+    ln, kinds = run_up_lengths(
+        blocked, np.array([[10, 10], [2, 15]]), np.array([[1, 0], [1, 0]]), *args
+    )
+    assert kinds == ["shortened", "shortened"] and ln.tolist() == [2.0, 2.0]
+    # two run-ups that would cross: the longer is shortened until they are one cell apart
+    starts, dirs = np.array([[10, 10], [7, 13]]), np.array([[-1, 0], [0, -1]])
+    ln, kinds = run_up_lengths(free, starts, dirs, *args)
+    a = [starts[i] * 2.0 - ln[i] * dirs[i] * 2.0 for i in range(2)]
+    assert segment_distance(a[0], starts[0] * 2.0, a[1], starts[1] * 2.0) >= 2.0
+    assert "full" in kinds and "shortened" in kinds
+    # a run-up through a standing drone's cell is cut short of it
+    ln, kinds = run_up_lengths(
+        free, np.array([[10, 10], [6, 10]]), np.array([[1, 0], [0, 0]]), *args
+    )
+    assert kinds == ["shortened", "standing"] and ln[0] == 3.0
+
+
+def test_the_fixed_world_starts_flying_its_vehicles_pass_the_start_at_its_pace():
+    fc = dict(pacing="fixed", max_ticks=24)
+    seen: dict[str, list[float]] = {}
+    cfg = EnvConfig()
+    flight = FlightConfig(**fc)
+    be = KinematicBackend(flight.grid, cfg.zones)
+    co = Coordinator(be, make_policy("smart_edf"), cfg, parse_condition("nominal"), flight)
+    run = co._flying_start
+
+    async def watched(loop, pilot):
+        await run(loop, pilot)
+        seen["speed"] = [math.hypot(v.vn, v.ve) for v in be.vehicles]
+        starts = GridFrame().cell_to_ne(np.asarray(cfg.starts))
+        seen["off"] = [
+            math.hypot(*(np.array(be.frames[i].to_grid(v.n, v.e)) - starts[i]))
+            for i, v in enumerate(be.vehicles)
+        ]
+
+    co._flying_start = watched  # type: ignore[method-assign]
+    flying = asyncio.run(co.run_episode(0))
+    standing, _ = _fly(**fc, fixed_start="standing")
+    assert flying.aborted is None and flying.start == ["full", "full"]
+    assert standing.start == [] and flying.record == standing.record  # the same world
+    # as the world's clock starts, every vehicle passes its start cell at about 8 m/s
+    assert min(seen["speed"]) > 7.0 and max(seen["off"]) < 1.5
+    # and the start from rest, which costs this airframe 7.7 m, is gone
+    fe, se = flying.error_array(), standing.error_array()
+    assert np.nanmax(fe) < 4.0 < np.nanmax(se)
+    names = [e["event"] for e in flying.events]
+    assert names.index("flying_start") > names.index("loop")

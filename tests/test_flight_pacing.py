@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ceda.flight.bound import stop_distance, surprise_bounds
-from ceda.flight.reference import GaussianPath, PaceLimits, Pacer, SpeedProfile
+from ceda.flight.reference import GaussianPath, PaceLimits, Pacer, RunUpProfile, SpeedProfile
 from ceda.flight.vehicle import MultirotorParams
 
 LIMITS = PaceLimits(accel=0.9 * 9.80665, drag=1.0, max_pace=4.0, max_speed=7.0, jerk=16.0)
@@ -195,3 +195,76 @@ def test_the_fixed_worlds_run_up_passes_the_start_at_the_worlds_pace():
     before = [h.copy() for h in pacer.history]
     pacer.run_up(first)  # only before the first step
     assert all(np.array_equal(a, b) for a, b in zip(before, pacer.history, strict=True))
+
+
+def test_a_falling_pace_cap_brakes_within_the_thrust_budget():
+    # under way at 7 m/s when a vehicle falls behind and the lag feedback caps the pace:
+    # the profile brakes to the cap within the budget; a cut to the cap in one integration
+    # step was a feed-forward of ~500 m/s², which PX4's anti-windup turned into a velocity
+    # integrator of ~11 m/s² and a held vehicle 5 m off its cell
+    path = GaussianPath(1.3)
+    pts = _path([(1, 0)] * 30)[None]
+    ds = 0.05
+    samples = np.arange(5.0, 30.0 + 1e-9, ds)
+    _, r1, r2 = path.evaluate(pts, 0, samples)
+    capped = PaceLimits(**{**LIMITS.__dict__, "max_pace": 0.2})
+    prof = SpeedProfile(5.0, ds, r1, r2, 3.5, capped, duration=2.0)
+    s, v, a = _profile_samples(prof, 2.0).T
+    _, q1, q2 = path.evaluate(pts, 0, s)
+    need = q2[0] * (v * v)[:, None] + q1[0] * a[:, None] + LIMITS.drag * q1[0] * v[:, None]
+    assert np.linalg.norm(need, axis=1).max() <= LIMITS.accel * 1.05
+    assert v[1] > 3.3 and v[-1] == pytest.approx(0.2, abs=1e-6)  # braked, then held at the cap
+
+
+def test_the_acceleration_feed_forward_never_exceeds_what_the_vehicle_can_produce():
+    pacer = Pacer(GaussianPath(1.3), LIMITS, accel_gain=1.2, accel_ff_max=11.0)
+    line = _path([(1, 0)] * 10 + [(-1, 0)] * 10)  # a reversal at full pace
+    pacer.reset(line[:1])
+    for k in range(1, 9):
+        pacer.commit(line[k : k + 1], line[None, k + 1 : k + 11])
+    pacer.s, pacer.pace = 8.0, 4.0
+    pacer.ramp(9.0, 0.25)  # the fixed world's reference: no braking for the reversal
+    acc = np.array([pacer.setpoints(t)[2][0] for t in np.arange(0.0, 0.25, 0.01)])
+    assert np.linalg.norm(acc, axis=1).max() == pytest.approx(11.0, abs=1e-6)  # clipped
+
+
+def test_a_flying_start_reaches_the_worlds_pace_at_step_zero_within_the_budget():
+    lim = LIMITS
+    prof = RunUpProfile(4.0, 2.0, lim.accel, lim.drag, lim.jerk)
+    ts = np.arange(0.0, prof.duration + 0.5, 0.01)
+    s, v, a = np.array([prof.at(t) for t in ts]).T
+    assert s[0] == pytest.approx(-prof.steps) and v[0] == 0.0
+    # at step 0 at the world's pace (8 m/s), then on at it: the fixed world's ramp
+    assert prof.at(prof.duration) == (0.0, 4.0, 0.0)
+    assert prof.at(prof.duration - 1e-3)[0] == pytest.approx(-4e-3, abs=1e-4)
+    assert prof.at(prof.duration - 1e-3)[1] == pytest.approx(4.0, abs=0.01)
+    speed, acc = v * 2.0, a * 2.0  # m/s, m/s²
+    assert (np.diff(s) > -1e-12).all()
+    assert (acc + lim.drag * speed).max() <= lim.accel + 1e-9  # thrust within the budget
+    assert np.abs(np.diff(acc)).max() <= 1.1 * lim.jerk * 0.01  # jerk, both ways
+    # the calibrated quad needs 13 m (6.5 cells) and 2.6 s to reach 8 m/s on 90 % thrust
+    assert 12.0 < prof.metres < 14.0 and 2.3 < prof.duration < 2.9
+    with pytest.raises(ValueError, match="run-up"):
+        RunUpProfile(5.0, 2.0, lim.accel, lim.drag, lim.jerk)  # 10 m/s: beyond its top speed
+
+
+def test_a_shortened_run_up_stands_beyond_its_length():
+    pacer = Pacer(GaussianPath(2.0), LIMITS)
+    start = np.array([[10.0, 10.0], [40.0, 40.0]])
+    pacer.reset(start)
+    first = start + np.array([[2.0, 0.0], [0.0, 2.0]])
+    pacer.set_ahead(np.stack([first + j * (first - start) for j in range(10)], axis=1))
+    pacer.run_up(first, np.array([np.inf, 2.0]), before=6.5)
+    pacer.s = -6.5
+    pts, j0 = pacer.points()
+    r, r1, _ = pacer.path.evaluate(pts, j0, np.array([-6.5, -1.0, 0.0]))
+    # the full run-up is straight and exact from where it sets off
+    assert np.allclose(r[0, 0], start[0] - [13.0, 0.0], atol=1e-4)
+    assert np.allclose(r1[0], [2.0, 0.0], atol=1e-4)
+    # the shortened one stands 2 cells back and never goes further
+    assert np.allclose(r[1, 0], start[1] - [0.0, 4.0], atol=0.1) and np.linalg.norm(r1[1, 0]) < 0.1
+    assert (pts[1, :, 1] >= start[1, 1] - 4.0 - 1e-9).all()
+    assert np.allclose(r[0, 2], start[0], atol=1e-4) and np.allclose(
+        r1[0, 2], [2.0, 0.0], atol=1e-4
+    )
+    assert np.linalg.norm(r[1, 2] - start[1]) < 0.5  # its kink, smoothed, passes near it

@@ -99,6 +99,13 @@ PacingOpt = Annotated[
         "| fixed (every tick, 4 Hz)."
     ),
 ]
+StartOpt = Annotated[
+    str,
+    typer.Option(
+        help="fixed pacing: flying (the world's clock starts as every vehicle passes its start "
+        "cell at the world's pace, after a run-up) | standing (at rest on the start cells)."
+    ),
+]
 SetpointsOpt = Annotated[
     str,
     typer.Option(
@@ -155,6 +162,7 @@ def fly_cmd(
     max_ticks: MaxTicksOpt = None,
     lookahead: LookaheadOpt = None,
     pacing: PacingOpt = None,
+    start: StartOpt = "flying",
     setpoints: SetpointsOpt = "path",
     feedforward: FeedforwardOpt = 0.5,
     sync_tolerance: SyncOpt = None,
@@ -262,6 +270,7 @@ def _flight_config(o: dict[str, Any]) -> Any:
         origin_north_m=north,
         origin_east_m=east,
         pacing=pacing or "paced",
+        fixed_start=o["start"],
         setpoints=o["setpoints"],
         feedforward_gain=o["feedforward"],
         max_ticks=o["max_ticks"],

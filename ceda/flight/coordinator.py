@@ -69,9 +69,9 @@ from ceda.env.types import WorldState
 from ceda.errors import CedaError
 from ceda.flight.backends import FlightBackend, FlightError, Telemetry
 from ceda.flight.conditions import Condition
-from ceda.flight.geometry import GridFrame
+from ceda.flight.geometry import GridFrame, run_up_lengths
 from ceda.flight.pilot import Pilot
-from ceda.flight.reference import GaussianPath, PaceLimits, Pacer
+from ceda.flight.reference import GaussianPath, PaceLimits, Pacer, RunUpProfile
 from ceda.flight.timeouts import within
 from ceda.flight.vehicle import LandedState, MultirotorParams
 from ceda.policies.base import Policy
@@ -79,6 +79,7 @@ from ceda.policies.base import Policy
 # `ceda fly --policy` default: the shipped trained policy (docs/model-card.md)
 DEFAULT_POLICY = "ceda"
 PACINGS = ("paced", "hold", "fixed")
+FIXED_STARTS = ("flying", "standing")
 SETPOINTS = ("path", "cell")
 RETURN_STACK_M = 2.0  # vertical spacing of the return legs (drone i at altitude + 2 i m)
 REPOSITION_STILL_M_S = 0.3  # the closed loop starts with the vehicles this still
@@ -87,6 +88,7 @@ TOP_UP_PER_TICK = 2  # the lookahead fills at up to 2 world steps per tick (1 ne
 START_STEPS = 20  # "after the start": once the vehicles have executed this many world steps
 REPOSITION_SPEED_M_S = 4.0  # the streamed legs to the start cells
 REPOSITION_ACCEL_M_S2 = 2.0
+RUN_UP_CLEARANCE_M = 2.0  # a flying start's run-up keeps one cell from every other drone's
 
 
 @dataclass(frozen=True)
@@ -102,6 +104,11 @@ class FlightConfig:
     # vehicles can follow along their paths; "hold" steps every tick unless a vehicle lags
     # its cell by more than sync_tolerance_m (the earlier default); "fixed" every tick
     pacing: str = "paced"
+    # "fixed" with "path" setpoints: the world's clock starts as every vehicle passes its
+    # start cell at the world's pace ("flying": each first backs off and runs up along its
+    # first move, docs/flight.md, "The flying start"), or with the vehicles at rest there
+    # ("standing", the earlier start)
+    fixed_start: str = "flying"
     # "hold": the lag that holds the world
     sync_tolerance_m: float = 2.0
     # "paced": the world steps when that leaves the worst vehicle no further from its cell,
@@ -181,7 +188,11 @@ class FlightConfig:
             "poll_s",
         ):
             positive(name)
-        for name, allowed in (("pacing", PACINGS), ("setpoints", SETPOINTS)):
+        for name, allowed in (
+            ("pacing", PACINGS),
+            ("setpoints", SETPOINTS),
+            ("fixed_start", FIXED_STARTS),
+        ):
             if getattr(self, name) not in allowed:
                 raise CedaError(
                     f"{name} = {getattr(self, name)!r} is unknown: choose one of "
@@ -290,6 +301,8 @@ class EpisodeLog:
     vehicles_down: list[bool | None] = field(default_factory=list)
     # the landing command was acknowledged by the vehicle (failsafe or normal landing)
     land_acked: dict[int, bool] = field(default_factory=dict)
+    # the fixed world's flying start, per drone: full, shortened or standing (empty: none)
+    start: list[str] = field(default_factory=list)
     wall_s: float = 0.0
     flight_s: float = 0.0  # backend-clock duration of the whole episode
 
@@ -346,6 +359,7 @@ class EpisodeLog:
             "wait_ticks": self.wait_ticks,
             "held": self.wait_ticks / self.ticks if self.ticks else None,
             "held_why": dict(self.held_why),
+            "start": list(self.start) or None,
             "aborted": self.aborted,
             "failsafes": list(self.failsafes),
             "seed": self.seed,
@@ -609,7 +623,11 @@ class Coordinator:
         target = self.grid.cell_to_ne(start_cells)
         self._event("reposition", cells=start_cells.tolist())
         await self._fly_legs(target)
+        await self._settle_at(target, "reposition to the start cells", "reposition_not_still")
 
+    async def _settle_at(self, target: np.ndarray, what: str, not_still: str) -> None:
+        """Wait until every vehicle is within the tolerance of ``target`` at its altitude
+        and nearly still (the ``not_still`` event names the ones that kept wobbling)."""
         # stillness is wanted, not required: after REPOSITION_SETTLE_S a vehicle hovering
         # in a slow wobble (seen with 8 vehicles in adjacent cells) no longer holds the start
         settle_end = self.backend.now() + REPOSITION_SETTLE_S
@@ -632,9 +650,9 @@ class Coordinator:
                     return False
             return True
 
-        await self._wait(there, self.cfg.reposition_timeout_s, "reposition to the start cells")
+        await self._wait(there, self.cfg.reposition_timeout_s, what)
         if wobbling:
-            self._event("reposition_not_still", speeds_m_s=wobbling)
+            self._event(not_still, speeds_m_s=wobbling)
 
     async def _fly_legs(self, target: np.ndarray) -> None:
         """Stream every vehicle a straight leg to ``target`` (``[N, 2]`` north, east) with a
@@ -708,6 +726,9 @@ class Coordinator:
         b.set_wind_cells(self._wind_cells(env))
         t0 = b.now()
         tick = 0
+        flying_start = (
+            cfg.pacing == "fixed" and cfg.fixed_start == "flying" and loop.pacer is not None
+        )
         while True:
             # ---- end of the previous tick: where the vehicles are
             tels = [self._tel(i) for i in range(self.n)]
@@ -730,6 +751,11 @@ class Coordinator:
                 self._lead(loop, pilot, env)
             loop.ready, loop.why = bool(loop.frames) or pilot.ready, "lag"
             go = loop.ready and self._may_step(loop, pilot, tels)
+            if go and flying_start:
+                # the world's clock starts as the vehicles pass their start cells
+                flying_start = False
+                await self._flying_start(loop, pilot)
+                t0 = b.now() - tick * cfg.tick_s
             chosen = pilot.chosen.copy() if filling else np.full(self.n, -1, np.int64)
             applied = np.full(self.n, -1, np.int64)
             if go:
@@ -772,7 +798,13 @@ class Coordinator:
             caution_speed=cfg.caution_speed_m_s,
         )
         path = GaussianPath(cfg.smoothing)
-        pacer = Pacer(path, limits, lead_s=cfg.lead_s, accel_gain=cfg.accel_ff_gain)
+        pacer = Pacer(
+            path,
+            limits,
+            lead_s=cfg.lead_s,
+            accel_gain=cfg.accel_ff_gain,
+            accel_ff_max=cfg.accel_ff_gain * cfg.vehicle_accel_m_s2,
+        )
         pacer.reset(self.grid.cell_to_ne(env.state.pos[0]))
         return pacer
 
@@ -791,7 +823,8 @@ class Coordinator:
             parts.append(loop.cells[:, None, :].astype(np.float64))
         ahead = np.concatenate(parts, axis=1)[:, : max(h, len(known))]
         loop.pacer.set_ahead(self.grid.cell_to_ne(ahead))
-        if self.cfg.pacing == "fixed" and loop.pacer.k == 0 and (loop.ready or loop.frames):
+        first = loop.pacer.k == 0 and len(loop.pacer.history) == 1
+        if self.cfg.pacing == "fixed" and first and (loop.ready or loop.frames):
             loop.pacer.run_up(loop.pacer.ahead[:, 0])
         loop.caution = []
         if self.cfg.caution_speed_m_s > 0 and predict:
@@ -973,25 +1006,92 @@ class Coordinator:
             pacer.ramp(float(pacer.k), dt)
         steps = max(1, round(cfg.stream_hz * dt))
         for k in range(steps):
-            pos, vel, acc = pacer.setpoints(k * dt / steps)
-            # all vehicles at once: over MAVSDK each call waits for its gRPC answer
-            await asyncio.gather(
-                *(
-                    b.set_setpoint(
-                        i,
-                        float(pos[i, 0]),
-                        float(pos[i, 1]),
-                        cfg.altitude(i),
-                        float(vel[i, 0]),
-                        float(vel[i, 1]),
-                        (float(acc[i, 0]), float(acc[i, 1])),
-                    )
-                    for i in flying
-                )
-            )
+            await self._send(pacer.setpoints(k * dt / steps), flying)
             if k + 1 < steps:
                 await b.sleep_until(tick_start + (k + 1) * dt / steps)
         pacer.advance(dt)
+
+    async def _send(
+        self, setpoints: tuple[np.ndarray, np.ndarray, np.ndarray], flying: list[int]
+    ) -> None:
+        """One path setpoint (position, velocity, acceleration ``[N, 2]``) to every vehicle
+        in ``flying``, all at once: over MAVSDK each call waits for its gRPC answer."""
+        cfg, b = self.cfg, self.backend
+        pos, vel, acc = setpoints
+        await asyncio.gather(
+            *(
+                b.set_setpoint(
+                    i,
+                    float(pos[i, 0]),
+                    float(pos[i, 1]),
+                    cfg.altitude(i),
+                    float(vel[i, 0]),
+                    float(vel[i, 1]),
+                    (float(acc[i, 0]), float(acc[i, 1])),
+                )
+                for i in flying
+            )
+        )
+
+    async def _flying_start(self, loop: _Loop, pilot: Pilot) -> None:
+        """The fixed world's clock starts as every vehicle passes its start cell at the
+        world's pace: each backs off opposite to its first move (as far as it needs to reach
+        one cell per tick, over free cells, clear of the other drones' run-ups, else as far
+        as it may, else it stands), then all accelerate along their curves' run-up together
+        (:class:`~ceda.flight.reference.RunUpProfile`), and the first tick begins as they
+        pass. Nothing here is measured: the world has not started (docs/flight.md)."""
+        cfg, b, pacer, env = self.cfg, self.backend, loop.pacer, loop.env
+        assert pacer is not None
+        # the world's first steps, known before its clock starts (the vehicles hover)
+        loop.top_up_left = cfg.lookahead_steps
+        self._top_up(loop, pilot)
+        self._lead(loop, pilot, env)
+        try:
+            prof = RunUpProfile(
+                cfg.tick_hz,
+                cfg.cell_size_m,
+                cfg.accel_budget * cfg.vehicle_accel_m_s2,
+                cfg.vehicle_drag_per_s,
+                cfg.jerk_m_s3,
+            )
+        except ValueError as exc:  # the airframe cannot reach the world's pace
+            self._event("flying_start", kinds=["standing"] * self.n, why=str(exc))
+            assert self._log is not None
+            self._log.start = ["standing"] * self.n
+            return
+        first = loop.frames[0].cells if loop.frames else pilot.next_cells(env)
+        dirs = np.where(loop.tracked[:, None], first - loop.cells, 0)
+        p = self.env_config.view_radius
+        h, w = self.env_config.height, self.env_config.width
+        free = ~env.state.obstacles[0, p : p + h, p : p + w]
+        lengths, kinds = run_up_lengths(
+            free, loop.cells, dirs, prof.steps, cfg.cell_size_m, RUN_UP_CLEARANCE_M
+        )
+        assert self._log is not None
+        self._log.start = kinds
+        # a full run-up's curve runs straight on beyond where it sets off (exact there); a
+        # shortened one stands beyond its length, so the vehicle never flies further back
+        reach = np.where(np.array(kinds) == "full", np.inf, lengths)
+        pacer.run_up(self.grid.cell_to_ne(first), reach, before=prof.steps)
+        pacer.s, pacer.pace, pacer.accel = -prof.steps, 0.0, 0.0
+        back = pacer.positions(pacer.s)
+        self._event(
+            "flying_start",
+            kinds=kinds,
+            run_up_m=[round(float(x) * cfg.cell_size_m, 2) for x in lengths],
+            duration_s=round(prof.duration, 2),
+        )
+        await self._fly_legs(back)
+        await self._settle_at(back, "back off for the flying start", "run_up_not_still")
+        pacer.profile = prof
+        t_start, flying = b.now(), self._flying()
+        period = 1.0 / cfg.stream_hz
+        for k in range(max(1, math.ceil(prof.duration / period - 1e-9))):
+            for i in flying:
+                self._tel(i)  # a vehicle that goes silent on the way is a failsafe
+            await self._send(pacer.setpoints(k * period), flying)
+            await b.sleep_until(t_start + min((k + 1) * period, prof.duration))
+        pacer.advance(prof.duration)
 
     def _wind_cells(self, env: VecDroneDeliveryEnv) -> np.ndarray:
         p = self.env_config.view_radius

@@ -95,3 +95,82 @@ def latlon_at(lat0: float, lon0: float, north: float, east: float) -> tuple[floa
     lat = lat0 + math.degrees(north / EARTH_RADIUS_M)
     lon = lon0 + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
     return lat, lon
+
+
+def segment_distance(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray) -> float:
+    """The smallest distance between the 2-D segments ``a0 a1`` and ``b0 b1`` (points where
+    a segment has no length)."""
+
+    def point_to(p: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> float:
+        d = q1 - q0
+        dd = float(d @ d)
+        u = 0.0 if dd < 1e-18 else min(max(float((p - q0) @ d) / dd, 0.0), 1.0)
+        return float(np.hypot(*(p - (q0 + u * d))))
+
+    def cross(o: np.ndarray, p: np.ndarray, q: np.ndarray) -> float:
+        return float((p[0] - o[0]) * (q[1] - o[1]) - (p[1] - o[1]) * (q[0] - o[0]))
+
+    c1, c2 = cross(a0, a1, b0), cross(a0, a1, b1)
+    c3, c4 = cross(b0, b1, a0), cross(b0, b1, a1)
+    if c1 * c2 < 0 and c3 * c4 < 0:
+        return 0.0  # they cross
+    return min(
+        point_to(a0, b0, b1), point_to(a1, b0, b1), point_to(b0, a0, a1), point_to(b1, a0, a1)
+    )
+
+
+def run_up_lengths(
+    free: np.ndarray,
+    starts: np.ndarray,
+    dirs: np.ndarray,
+    want: float,
+    cell_m: float,
+    clearance_m: float,
+) -> tuple[np.ndarray, list[str]]:
+    """How far (world steps) each drone may back off its start cell for a flying start:
+    ``want`` steps opposite to its first move ``dirs[i]`` (cells ``(dx, dy)``, zero for a
+    drone the world does not move at its first step), over free cells only (``free``:
+    ``bool[H, W]`` indexed ``[y, x]``, inside the grid and not an obstacle), and no nearer
+    than ``clearance_m`` to another drone's run-up (its leg back and forth; a standing
+    drone's is its start cell): of two that come nearer, the longer is shortened a cell
+    at a time. Returns the lengths and, per drone, ``full``, ``shortened`` (the longest
+    free straight run-up) or ``standing``."""
+    n = len(starts)
+    h, w = free.shape
+    need = math.ceil(want - 1e-9)
+    lengths = np.zeros(n)
+    for i in range(n):
+        d = np.asarray(dirs[i], dtype=np.int64)
+        if not d.any():
+            continue
+        ok = 0
+        for j in range(1, need + 1):
+            x, y = (np.asarray(starts[i], dtype=np.int64) - j * d).tolist()
+            if not (0 <= x < w and 0 <= y < h and free[y, x]):
+                break
+            ok = j
+        lengths[i] = want if ok == need else float(ok)
+    start_m = np.asarray(starts, dtype=np.float64) * cell_m
+    dir_m = np.asarray(dirs, dtype=np.float64) * cell_m
+
+    def conflict() -> tuple[int, int] | None:
+        for i in range(n):
+            for j in range(i + 1, n):
+                gap = segment_distance(
+                    start_m[i] - lengths[i] * dir_m[i],
+                    start_m[i],
+                    start_m[j] - lengths[j] * dir_m[j],
+                    start_m[j],
+                )
+                if gap < clearance_m - 1e-9 and (lengths[i] > 0 or lengths[j] > 0):
+                    return i, j
+        return None
+
+    while (pair := conflict()) is not None:
+        k = max(pair, key=lambda d: lengths[d])
+        lengths[k] = float(max(0, math.ceil(lengths[k] - 1e-9) - 1))
+    kinds = [
+        "standing" if lengths[i] == 0 else ("full" if lengths[i] == want else "shortened")
+        for i in range(n)
+    ]
+    return lengths, kinds

@@ -153,10 +153,17 @@ class SpeedProfile:
             j = min(int((ahead - s0) / ds), m - 2) if m > 1 else 0
             f = 0.0 if m < 2 else min(max((ahead - s0) / ds - j, 0.0), 1.0)
             limit = math.sqrt(max(back[j] + f * (back[min(j + 1, m - 1)] - back[j]), 0.0))
-            a = min(hi, (limit - v) / h)
+            # a pace cap below the current pace (the lag feedback: a vehicle fell behind)
+            # is approached like the backward limit, never in one step: that would be an
+            # acceleration feed-forward of hundreds of m/s², which PX4's tracking
+            # anti-windup turns into a velocity integrator of ~10 m/s² (a held vehicle
+            # then drifted 5 m: docs/flight.md, "The default maximum")
+            a = min(hi, (min(limit, limits.max_pace) - v) / h)
             if math.isfinite(lo):  # brake no harder than the budget allows (lo > 0: the
                 a = max(a, min(lo, 0.0))  # pace is over every limit; braking is the way out)
-            a = min(max(a, -v / h), (limits.max_pace - v) / h)
+            a = max(a, -v / h)
+            if v <= limits.max_pace:
+                a = min(a, (limits.max_pace - v) / h)
             out_s.append(s)
             out_v.append(v)
             out_a.append(a)
@@ -229,6 +236,58 @@ class RampProfile:
         return self.s0 + self.rate * max(t, 0.0), self.rate, 0.0
 
 
+class RunUpProfile:
+    """A flying start's progress: from rest ``steps`` world steps before step 0 to the
+    world's ``pace`` (world steps per second) at step 0, then that pace (the fixed world).
+
+    Integrated along a straight run-up of ``cell`` metres per world step, as fast as the
+    vehicles may: the thrust ``a + k v`` within ``accel``, the acceleration built up and
+    taken back at no more than ``jerk`` (it reaches 0 as the speed reaches the world's,
+    where the ramp of the fixed world takes over), in steps of ``h`` seconds. The run-up's
+    length (``steps``) and duration (``duration``) are what it takes."""
+
+    def __init__(
+        self, pace: float, cell: float, accel: float, drag: float, jerk: float, h: float = 0.01
+    ) -> None:
+        target = pace * cell  # m/s
+        if not (pace > 0 and cell > 0 and jerk > 0 and accel > drag * target):
+            raise ValueError(
+                f"a run-up to {target:g} m/s needs accel > drag x speed "
+                f"({accel:g} <= {drag:g} x {target:g}) and pace, cell, jerk > 0"
+            )
+        self.pace, self.cell, self.h = float(pace), float(cell), float(h)
+        x = v = a = 0.0
+        xs, vs, acs = [], [], []
+        while v < target - 1e-9:
+            a = min(
+                a + jerk * h,
+                accel - drag * v,
+                # room to take the acceleration back at the jerk, step by step:
+                # a h + (a - jerk h) h + ... <= target - v
+                0.5 * (math.sqrt((jerk * h) ** 2 + 8.0 * jerk * (target - v)) - jerk * h),
+                (target - v) / h,
+            )
+            xs.append(x)
+            vs.append(v)
+            acs.append(a)
+            x += v * h + 0.5 * a * h * h
+            v += a * h
+        self.metres = x
+        self.steps = x / cell  # world steps before step 0 where it sets off
+        self.duration = len(xs) * h
+        self._x, self._v, self._a = xs, vs, acs
+
+    def at(self, t: float) -> tuple[float, float, float]:
+        """``s, s', s''`` at ``t`` seconds after setting off (``s = 0`` at ``duration``)."""
+        if t >= self.duration:
+            return (t - self.duration) * self.pace, self.pace, 0.0
+        n = min(max(int(t / self.h + 1e-9), 0), len(self._x) - 1)
+        tau = max(t - n * self.h, 0.0)
+        v0, a = self._v[n], self._a[n]
+        x = self._x[n] + v0 * tau + 0.5 * a * tau * tau
+        return (x - self.metres) / self.cell, (v0 + a * tau) / self.cell, a / self.cell
+
+
 class Pacer:
     """Every drone's control points, the shared progress ``s`` and the setpoints along it.
 
@@ -245,16 +304,20 @@ class Pacer:
         ds: float = 0.25,
         lead_s: float = 0.0,
         accel_gain: float = 1.0,
+        accel_ff_max: float = math.inf,
     ) -> None:
         self.path, self.lim, self.ds = path, limits, float(ds)
         self.lead_s, self.accel_gain = float(lead_s), float(accel_gain)
+        # never feed forward more than the vehicle can produce: PX4's tracking anti-windup
+        # integrates the excess of the acceleration setpoint over the produced thrust
+        self.accel_ff_max = float(accel_ff_max)
         self.history: list[np.ndarray] = []  # [N, 2] metres per world step
         self.ahead = np.zeros((0, 0, 2))  # [N, H, 2]: world steps K + 1 .. K + H
         self.k = 0  # world steps taken
         self.s = 0.0
         self.pace = 0.0  # s' (world steps per second)
         self.accel = 0.0  # s'' (world steps per second²)
-        self.profile: SpeedProfile | RampProfile | None = None
+        self.profile: SpeedProfile | RampProfile | RunUpProfile | None = None
         self.caution: list[int] = []  # world steps after which the policy may re-decide
 
     def reset(self, start: np.ndarray) -> None:
@@ -262,23 +325,32 @@ class Pacer:
         self.ahead = self.history[0][:, None, :].copy()
         self.k, self.s, self.pace, self.accel, self.profile = 0, 0.0, 0.0, 0.0, None
 
-    def run_up(self, first: np.ndarray) -> None:
+    def run_up(
+        self, first: np.ndarray, lengths: np.ndarray | None = None, before: float = 0.0
+    ) -> None:
         """Before the world's first step: control points before step 0 continue the first
-        move backwards (``first``: ``[N, 2]``, where step 1 puts every drone). The curve
+        move backwards (``first``: ``[N, 2]``, where step 1 puts every drone), for
+        ``lengths[i]`` world steps (then they stand; ``None`` or ``inf``: without end), and
+        far enough for the curve to be evaluated from ``s = -before``. The curve
         then passes the start cell at the world's pace instead of easing out of it: a
-        world that never waits sets off at one cell per tick, and the vehicle, at rest
-        there, is told so at once and accelerates at full thrust from the first instant
-        (the fixed world; the steps before 0 are never flown or measured)."""
-        if self.k != 0 or len(self.history) != 1:
+        world that never waits sets off at one cell per tick. From a standing start the
+        vehicle, at rest there, is told so at once and accelerates at full thrust from
+        the first instant (the steps before 0 are neither measured nor, then, flown); a
+        flying start flies them (:class:`RunUpProfile`). Called again before step 1, it
+        replaces the run-up."""
+        if self.k != 0:
             return
-        start = self.history[0]
+        start = self.history[-1]
         step = np.asarray(first, dtype=np.float64) - start
-        back = self.path.window() + 1
-        self.history = [start - j * step for j in range(back, 0, -1)] + [start]
+        back = self.path.window() + 1 + max(0, math.ceil(before))
+        reach = np.full(len(start), np.inf) if lengths is None else np.asarray(lengths, float)
+        self.history = [
+            start - np.minimum(j, reach)[:, None] * step for j in range(back, 0, -1)
+        ] + [start]
 
     def points(self) -> tuple[np.ndarray, int]:
         """Control points ``[N, J, 2]`` and the world step of the first."""
-        back = self.path.window() + 1
+        back = self.path.window() + 1 + max(0, math.ceil(-self.s))  # a run-up before 0
         past = self.history[-back:]
         pts = np.concatenate([np.stack(past, axis=1), self.ahead], axis=1)
         return pts, self.k - len(past) + 1
@@ -358,6 +430,8 @@ class Pacer:
         r, r1, r2 = self.path.evaluate(pts, j0, np.array([s, sl]))
         inertia = r2[:, 1] * vl * vl + r1[:, 1] * al
         acc = self.accel_gain * inertia + self.lim.drag * r1[:, 1] * vl
+        norm = np.linalg.norm(acc, axis=-1, keepdims=True)
+        acc = acc * np.minimum(1.0, self.accel_ff_max / np.maximum(norm, 1e-12))
         return r[:, 0], r1[:, 0] * v, acc
 
     def advance(self, t: float) -> None:
