@@ -268,3 +268,19 @@ def test_a_shortened_run_up_stands_beyond_its_length():
         r1[0, 2], [2.0, 0.0], atol=1e-4
     )
     assert np.linalg.norm(r[1, 2] - start[1]) < 0.5  # its kink, smoothed, passes near it
+
+
+def test_a_widened_blip_brings_the_curve_that_far_towards_it():
+    blip = _path([(0, 0)] * 10 + [(1, 0), (-1, 0)] + [(0, 0)] * 10)  # a step off and back
+    run = _path([(1, 0)] * 22)
+    for reach, want in ((0.0, 0.307), (0.45, 0.45)):
+        for line, straight in ((blip, False), (run, True)):
+            pacer = Pacer(GaussianPath(1.3), LIMITS, blip_reach=reach)
+            pacer.reset(line[:1])
+            for k in range(1, 8):
+                pacer.commit(line[k : k + 1], line[None, k + 1 : k + 15])
+            r, _, _ = pacer.path.evaluate(*pacer.points(), np.array([11.0]))
+            if straight:  # nothing to widen: exact
+                assert r[0, 0] == pytest.approx(line[11], abs=1e-5)
+            else:  # cells towards the blip at its step
+                assert r[0, 0, 0] / 2.0 == pytest.approx(want, abs=0.005)

@@ -35,11 +35,13 @@ simulation the lookahead is a reaction delay of as many steps (docs/flight.md).
 
 **Phases.** connect (by the backend, once) -> arm (retried until the autopilot is ready)
 -> take off -> offboard (setpoints streamed first) -> reposition to the start cells ->
-closed loop -> return the drones still in the air to their landing zones and land ->
-disarm. When the world's episode ends with drones airborne (the horizon, or a battery
-empty), those drones fly back to their own landing zone at stacked heights (drone ``i``
-at ``altitude + 2 i`` m, so the return legs cannot meet) and land; a drone whose world
-battery is empty lands where it is. None of this counts in the world's metrics.
+closed loop (the fixed world's clock starts, by default, as the vehicles pass their start
+cells at its pace after a run-up: :meth:`Coordinator._flying_start`) -> return the drones
+still in the air to their landing zones and land -> disarm. When the world's episode ends
+with drones airborne (the horizon, or a battery empty), those drones fly back to their own
+landing zone at stacked heights (drone ``i`` at ``altitude + 2 i`` m, so the return legs
+cannot meet) and land; a drone whose world battery is empty lands where it is. None of
+this counts in the world's metrics.
 
 **Failsafes.** Telemetry older than ``telemetry_timeout_s`` from any vehicle that is
 flying: every vehicle is commanded to hold, then after ``hold_before_land_s`` to land (the
@@ -133,6 +135,9 @@ class FlightConfig:
     # cannot then throw them far off it (0: no caution)
     caution_speed_m_s: float = 4.0
     jerk_m_s3: float = 16.0  # how fast the reference's acceleration may build up
+    # how far (cells) the path curve reaches towards a one-step blip (0: as the kernel
+    # smooths it, ~0.3); measured as a candidate (docs/flight.md, "One-step reversals")
+    blip_reach_cells: float = 0.0
     lead_s: float = 0.3  # the acceleration feed-forward leads by the attitude response
     # PX4's velocity loop subtracts MPC_XY_VEL_D_ACC (0.2) x the measured acceleration: the
     # inertial feed-forward is scaled by 1 + 0.2 so the vehicle gets the acceleration planned
@@ -209,6 +214,7 @@ class FlightConfig:
             ("lag_full_steps", 0.0, 5.0),
             ("caution_speed_m_s", 0.0, 20.0),
             ("vehicle_drag_per_s", 0.0, 10.0),
+            ("blip_reach_cells", 0.0, 0.5),
         ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
@@ -804,6 +810,7 @@ class Coordinator:
             lead_s=cfg.lead_s,
             accel_gain=cfg.accel_ff_gain,
             accel_ff_max=cfg.accel_ff_gain * cfg.vehicle_accel_m_s2,
+            blip_reach=cfg.blip_reach_cells,
         )
         pacer.reset(self.grid.cell_to_ne(env.state.pos[0]))
         return pacer

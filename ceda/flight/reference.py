@@ -305,8 +305,11 @@ class Pacer:
         lead_s: float = 0.0,
         accel_gain: float = 1.0,
         accel_ff_max: float = math.inf,
+        blip_reach: float = 0.0,
     ) -> None:
         self.path, self.lim, self.ds = path, limits, float(ds)
+        # how far (in cells) the curve reaches towards a one-step blip (0: as smoothed)
+        self.blip_reach = float(blip_reach)
         self.lead_s, self.accel_gain = float(lead_s), float(accel_gain)
         # never feed forward more than the vehicle can produce: PX4's tracking anti-windup
         # integrates the excess of the acceleration setpoint over the produced thrust
@@ -353,7 +356,27 @@ class Pacer:
         back = self.path.window() + 1 + max(0, math.ceil(-self.s))  # a run-up before 0
         past = self.history[-back:]
         pts = np.concatenate([np.stack(past, axis=1), self.ahead], axis=1)
+        if self.blip_reach > 0 and pts.shape[1] >= 3:
+            pts = self._widen_blips(pts)
         return pts, self.k - len(past) + 1
+
+    def _widen_blips(self, pts: np.ndarray) -> np.ndarray:
+        """A one-step blip (the steps before and after it on one cell, a held cell's step
+        off and back) pulled out so that the curve reaches ``blip_reach`` of the way to
+        it: the kernel alone reaches its weight at 0 (0.31 at sigma 1.3), and for the tick
+        the world's cell is the blip's the vehicle is then ~2 m from it."""
+        sigma = self.path.sigma
+        g0 = 1.0 / (sigma * math.sqrt(2.0 * math.pi))
+        gain = self.blip_reach / g0
+        if gain <= 1.0:
+            return pts
+        prev, mid, nxt = pts[:, :-2], pts[:, 1:-1], pts[:, 2:]
+        same = np.all(np.abs(prev - nxt) < 1e-9, axis=-1)
+        off = np.any(np.abs(mid - prev) > 1e-9, axis=-1)
+        blip = (same & off)[..., None]
+        out = pts.copy()
+        out[:, 1:-1] = np.where(blip, prev + gain * (mid - prev), mid)
+        return out
 
     def commit(self, cells: np.ndarray, ahead: np.ndarray) -> None:
         """The world took a step: where it put every drone, and the path ahead of that."""
