@@ -211,3 +211,27 @@ def test_without_give_way_random_legal_moves_do_collide():
 def test_give_way_needs_the_mask():
     with pytest.raises(ConfigError, match="give_way = true needs mask_actions = true"):
         TrainConfig(give_way=True)
+
+
+def test_no_reversal_training_never_undoes_a_move_unless_forced(tmp_path):
+    from ceda.agents.actions import make_action_space
+
+    cfg = guided_tiny(give_way=True, no_reversal=True)
+    train(cfg, tmp_path / "run", show_progress=False)
+    buf = JointReplayBuffer(cfg.buffer_size, 2, cfg.obs_dim)
+    buf.load(tmp_path / "run" / "replay.npz")
+    k = len(buf)
+    prev = buf.obs[:k, :, -NUM_ACTIONS:]
+    back = {Action.UP: Action.DOWN, Action.DOWN: Action.UP, Action.LEFT: Action.RIGHT}
+    back[Action.RIGHT] = Action.LEFT
+    legal = make_action_space("primitive", cfg.env, True, True, True).legal(buf.obs[:k])
+    had = prev.sum(-1) > 0
+    undo = np.zeros_like(had)
+    for a, r in back.items():
+        undo |= (prev.argmax(-1) == a) & (buf.action[:k] == r) & had
+    active = buf.active[:k]
+    assert (active & had).sum() > 20
+    # an undo happens only where it was the one legal move left
+    assert (legal[undo & active].sum(-1) == 1).all()
+    with pytest.raises(ConfigError, match="no_reversal = true needs mask_actions"):
+        TrainConfig(no_reversal=True)

@@ -39,6 +39,8 @@ from ceda.agents.masking import (
     legal_actions,
     legal_actions_torch,
     neighbour_slots,
+    no_reversal,
+    no_reversal_torch,
 )
 from ceda.config import EnvConfig
 from ceda.env.observation import ObservationLayout
@@ -75,24 +77,36 @@ class PrimitiveActions:
         layout: ObservationLayout,
         mask: bool = False,
         give_way: tuple[int, int] | None = None,
+        no_reversal: bool = False,
     ) -> None:
         """``give_way``: the grid's ``(width, height)`` to add the give-way rule
-        (:func:`ceda.agents.masking.give_way`; needs ``mask``), or None."""
+        (:func:`ceda.agents.masking.give_way`; needs ``mask``), or None;
+        ``no_reversal``: never undo the previous move (:func:`ceda.agents.masking.
+        no_reversal`; the observations must end with the ``guidance`` extras)."""
         self.n = NUM_ACTIONS
         self.layout, self.mask, self.give_way = layout, mask, give_way
+        self.no_reversal = no_reversal
         self._slots = torch.from_numpy(neighbour_slots(layout))
 
     def legal(self, obs: np.ndarray) -> np.ndarray | None:
         if not self.mask:
             return None
         legal = legal_actions(obs, self.layout)
-        return legal if self.give_way is None else give_way(legal, obs, *self.give_way)
+        if self.give_way is not None:
+            legal = give_way(legal, obs, *self.give_way)
+        if self.no_reversal:
+            legal = no_reversal(legal, obs[..., -NUM_ACTIONS:])
+        return legal
 
     def legal_torch(self, obs: torch.Tensor) -> torch.Tensor | None:
         if not self.mask:
             return None
         legal = legal_actions_torch(obs, self._slots)
-        return legal if self.give_way is None else give_way_torch(legal, obs, *self.give_way)
+        if self.give_way is not None:
+            legal = give_way_torch(legal, obs, *self.give_way)
+        if self.no_reversal:
+            legal = no_reversal_torch(legal, obs[..., -NUM_ACTIONS:])
+        return legal
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         pass
@@ -187,11 +201,16 @@ def checked_choices(kind: str, choice: np.ndarray, shape: tuple[int, ...], n: in
 
 
 def make_action_space(
-    name: str, env: EnvConfig, mask_actions: bool = False, give_way: bool = False
+    name: str,
+    env: EnvConfig,
+    mask_actions: bool = False,
+    give_way: bool = False,
+    no_reversal: bool = False,
 ) -> PrimitiveActions | TargetActions:
     layout = ObservationLayout.from_config(env)
     if name == "primitive":
-        return PrimitiveActions(layout, mask_actions, (env.width, env.height) if give_way else None)
+        grid = (env.width, env.height) if give_way else None
+        return PrimitiveActions(layout, mask_actions, grid, no_reversal)
     if name == "targets":
         return TargetActions(layout, env.low_battery / env.battery_capacity)
     raise CedaError(f"action_space {name!r} is unknown: choose one of {', '.join(ACTION_SPACES)}")

@@ -67,6 +67,9 @@ class TrainConfig:
     # beyond the paper, with mask_actions: no move onto the nearest drone's cell, and every
     # drone but drone 0 keeps out of the cells next to it (ceda/agents/masking.py)
     give_way: bool = False
+    # beyond the paper, with mask_actions and obs_features = guidance: never undo the
+    # previous move (ceda/agents/masking.py)
+    no_reversal: bool = False
     # what the network's outputs mean (ceda/agents/actions.py): "primitive" moves (the
     # paper) or "targets" (a patient slot, wait at home, land; flown by the baselines'
     # hazard-aware path follower), beyond the paper
@@ -145,6 +148,11 @@ class TrainConfig:
             )
         if self.give_way and not self.mask_actions:
             raise ConfigError("give_way = true needs mask_actions = true (it is part of the mask)")
+        if self.no_reversal and not (self.mask_actions and self.obs_features == "guidance"):
+            raise ConfigError(
+                "no_reversal = true needs mask_actions = true and obs_features = guidance "
+                "(the guidance extras carry the previous action)"
+            )
         if self.obs_features not in ("none", "guidance"):
             raise ConfigError(
                 f"obs_features = {self.obs_features!r} is unknown: choose none or guidance"

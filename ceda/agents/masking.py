@@ -18,6 +18,12 @@ the rule lowers collisions without ruling them out. Measured reason (docs/traini
 "The guided preset"): a greedy primitive-move network replays the same conflict step after
 step (both drones stay, see the same inputs, choose the same moves), 31 collisions per
 episode on validation seeds, 163 of 178 of them two drones stepping into one cell.
+
+``no_reversal`` (``TrainConfig.no_reversal``, needs the ``guidance`` extras, which carry
+the previous action) takes away the move that undoes the drone's previous move. A
+shortest path never reverses; a greedy network whose Q-values for opposite moves differ
+by less than their noise does, step after step: 37 % of the moves of the guided run
+without it (episode 200, 8 validation episodes) undid the move before.
 """
 
 from __future__ import annotations
@@ -103,3 +109,24 @@ def give_way_torch(legal: torch.Tensor, obs: torch.Tensor, width: int, height: i
     strict, relaxed = legal & ok_strict, legal & ok_relaxed
     pick = torch.where(strict.any(-1, keepdim=True), strict, relaxed)
     return torch.where(pick.any(-1, keepdim=True), pick, legal)
+
+
+_REVERSE = np.array([1, 0, 3, 2], dtype=np.int64)  # UP<->DOWN, LEFT<->RIGHT
+
+
+def no_reversal(legal: np.ndarray, prev: np.ndarray) -> np.ndarray:
+    """``legal`` (``bool[..., 5]``) without the move that undoes the previous one;
+    ``prev`` (``[..., 5]``) is the previous action one-hot (all zeros: none yet), the
+    last five floats of the ``guidance`` extras. Where that leaves nothing legal the
+    move stays legal."""
+    strict = legal.copy()
+    strict[..., :4] &= ~(prev[..., _REVERSE] > 0.5)
+    return np.where(strict.any(-1, keepdims=True), strict, legal)
+
+
+def no_reversal_torch(legal: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
+    """:func:`no_reversal` on tensors."""
+    back = prev[..., torch.from_numpy(_REVERSE)] > 0.5
+    ok = torch.cat([~back, torch.ones_like(back[..., :1])], -1)
+    strict = legal & ok
+    return torch.where(strict.any(-1, keepdim=True), strict, legal)

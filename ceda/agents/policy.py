@@ -66,6 +66,7 @@ class CedaPolicy:
         name: str = "ceda",
         mask_actions: bool = False,
         give_way: bool = False,
+        no_reversal: bool = False,
         action_space: str = "primitive",
         decide_every: int = 25,
         obs_features: str = "none",
@@ -85,6 +86,7 @@ class CedaPolicy:
             )
         self.mask_actions = mask_actions
         self.give_way = give_way
+        self.no_reversal = no_reversal
         self.action_space = action_space
         self.obs_features = obs_features
         self._features: GuidanceFeatures | None = None  # built on the first reset
@@ -121,6 +123,7 @@ class CedaPolicy:
         label = Path(path).parent.name or Path(path).stem
         mask = bool(data["config"].get("mask_actions", False))
         yields = bool(data["config"].get("give_way", False))
+        no_back = bool(data["config"].get("no_reversal", False))
         every = int(data["config"].get("decide_every", 25))
         return cls(
             net,
@@ -129,6 +132,7 @@ class CedaPolicy:
             name=f"ceda[{label}:{execution}]",
             mask_actions=mask,
             give_way=yields,
+            no_reversal=no_back,
             action_space=space,
             decide_every=every,
             obs_features=features,
@@ -137,7 +141,7 @@ class CedaPolicy:
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         if self._space is None:
             self._space = make_action_space(
-                self.action_space, env.cfg, self.mask_actions, self.give_way
+                self.action_space, env.cfg, self.mask_actions, self.give_way, self.no_reversal
             )
         self._space.reset(env, worlds)
         if self._clock is not None:
@@ -206,11 +210,12 @@ class CedaPolicy:
         """The network's (ε-)greedy choices over the legal ones, ``int64[B, N]``."""
         if self._space is None:
             self.reset(env)
-        x = self.joint(self._read(obs, env), env)
+        own = self._read(obs, env)
+        x = self.joint(own, env)
         with torch.no_grad():
             q = self.net(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)))
-        # legality from the true own observation, never a stale one
-        legal = self._space.legal(obs)
+        # legality from the true own observation (with its extras), never a stale one
+        legal = self._space.legal(own)
         if legal is not None:
             q = masked(q, torch.from_numpy(legal))
         actions = q.argmax(dim=-1).numpy().astype(np.int64)

@@ -241,7 +241,9 @@ class Worlds:
     def __init__(self, cfg: TrainConfig, c: Counters) -> None:
         b, n, d = cfg.num_envs, cfg.env.num_drones, cfg.obs_dim
         self.cfg = cfg
-        self.space = make_action_space(cfg.action_space, cfg.env, cfg.mask_actions, cfg.give_way)
+        self.space = make_action_space(
+            cfg.action_space, cfg.env, cfg.mask_actions, cfg.give_way, cfg.no_reversal
+        )
         # target choices are held between events and learned over the steps they were
         # held (ceda/agents/actions.py DecisionClock); primitive moves are decided every step
         self.clock = DecisionClock(cfg.decide_every) if cfg.action_space == "targets" else None
@@ -457,6 +459,7 @@ def evaluate_greedy(net: QNetwork, cfg: TrainConfig) -> dict[str, dict[str, floa
         copy.deepcopy(net),
         mask_actions=cfg.mask_actions,
         give_way=cfg.give_way,
+        no_reversal=cfg.no_reversal,
         action_space=cfg.action_space,
         decide_every=cfg.decide_every,
         obs_features=cfg.obs_features,

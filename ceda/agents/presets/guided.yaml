@@ -25,6 +25,7 @@ n_step: 1
 mask_landed: true
 mask_actions: true         # never a move into a seen obstacle, never LAND off the zone
 give_way: true             # no move onto the nearest drone, drones 1.. keep a cell away
+no_reversal: true          # never undo the previous move (37 % of greedy moves did, without it)
 obs_features: guidance
 grad_clip: 1.0
 target_update_episodes: 10
