@@ -486,6 +486,11 @@ def test_flight_config_names_bad_values():
     with pytest.raises(CedaError, match=r"lag_stop_steps = 0\.5 must exceed"):
         FlightConfig(lag_stop_steps=0.5)
     assert FlightConfig().smoothing == 1.3 and FlightConfig(pacing="fixed").smoothing == 2.0
+    assert FlightConfig().blip_reach == 0.45 and FlightConfig(pacing="fixed").blip_reach == 0.0
+    with pytest.raises(CedaError, match="blip_reach_cells"):
+        FlightConfig(blip_reach_cells=0.9)
+    with pytest.raises(CedaError, match="fixed_start"):
+        FlightConfig(fixed_start="rolling")
     with pytest.raises(CedaError, match="cell size = -1"):
         GridFrame(-1)
 
@@ -541,6 +546,7 @@ def test_fly_command_writes_json_and_figures(tmp_path):
         (["--sweep", "--condition", "battery"], "--sweep"),
         (["--pacing", "warp"], "pacing = 'warp' is unknown"),
         (["--pacing", "hold", "--sync-tolerance", "0"], "--sync-tolerance 0 is the fixed world"),
+        (["--start", "rolling"], "fixed_start = 'rolling' is unknown: choose one of flying"),
         (["--setpoints", "cell"], "setpoints = 'path'"),
         (["--set", "env.p_fail=7"], "env.p_fail = 7"),
     ],

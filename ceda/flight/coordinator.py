@@ -135,9 +135,10 @@ class FlightConfig:
     # cannot then throw them far off it (0: no caution)
     caution_speed_m_s: float = 4.0
     jerk_m_s3: float = 16.0  # how fast the reference's acceleration may build up
-    # how far (cells) the path curve reaches towards a one-step blip (0: as the kernel
-    # smooths it, ~0.3); measured as a candidate (docs/flight.md, "One-step reversals")
-    blip_reach_cells: float = 0.0
+    # how far (cells) the path curve reaches towards a one-step blip (a step off a cell and
+    # straight back; 0: as the kernel smooths it, ~0.3 cells); None: 0.45 "paced" (chosen
+    # on validation seeds, docs/flight.md, "One-step reversals"), 0 "fixed" / "hold"
+    blip_reach_cells: float | None = None
     lead_s: float = 0.3  # the acceleration feed-forward leads by the attitude response
     # PX4's velocity loop subtracts MPC_XY_VEL_D_ACC (0.2) x the measured acceleration: the
     # inertial feed-forward is scaled by 1 + 0.2 so the vehicle gets the acceleration planned
@@ -217,6 +218,8 @@ class FlightConfig:
             ("blip_reach_cells", 0.0, 0.5),
         ):
             v = getattr(self, name)
+            if v is None and name == "blip_reach_cells":
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
                 raise CedaError(f"{name} = {v!r} must be a number in [{lo:g}, {hi:g}]")
         if not self.lag_full_steps < self.lag_stop_steps:
@@ -253,6 +256,13 @@ class FlightConfig:
         if self.smoothing_steps is not None:
             return float(self.smoothing_steps)
         return 1.3 if self.pacing == "paced" else 2.0
+
+    @property
+    def blip_reach(self) -> float:
+        """How far the path curve reaches towards a one-step blip (cells)."""
+        if self.blip_reach_cells is not None:
+            return float(self.blip_reach_cells)
+        return 0.45 if self.pacing == "paced" else 0.0
 
     @property
     def tick_s(self) -> float:
@@ -810,7 +820,7 @@ class Coordinator:
             lead_s=cfg.lead_s,
             accel_gain=cfg.accel_ff_gain,
             accel_ff_max=cfg.accel_ff_gain * cfg.vehicle_accel_m_s2,
-            blip_reach=cfg.blip_reach_cells,
+            blip_reach=cfg.blip_reach,
         )
         pacer.reset(self.grid.cell_to_ne(env.state.pos[0]))
         return pacer
