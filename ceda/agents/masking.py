@@ -12,9 +12,10 @@ nearest drone's offset, agent features ``dx/W, dy/H``): no drone moves onto the 
 drone's cell, and every drone but drone 0 also keeps out of the cells next to it. Two
 drones collide only by ending in one cell or swapping (SPEC §2, step 4); the first needs a
 cell next to both, which only drone 0 may enter, the second needs a move onto the other's
-cell. Where the rule leaves no legal action, only "not onto its cell" is kept (and then
-only the obstacle mask). With more drones the observation shows only the nearest one, so
-the rule lowers collisions without ruling them out. Measured reason (docs/training.md,
+cell. Where the rule leaves no legal action the drone stays put (``LAND``: away from its
+zone an invalid landing, never a collision), as the target executor's separation rule
+does. With more drones the observation shows only the nearest one, so the rule lowers
+collisions without ruling them out. Measured reason (docs/training.md,
 "The guided preset"): a greedy primitive-move network replays the same conflict step after
 step (both drones stay, see the same inputs, choose the same moves), 31 collisions per
 episode on validation seeds, 163 of 178 of them two drones stepping into one cell.
@@ -86,11 +87,11 @@ def give_way(legal: np.ndarray, obs: np.ndarray, width: int, height: int) -> np.
     dy = np.rint(obs[..., i + 1] * height).astype(np.int64)
     dist = np.abs(_MOVES[:, 0] - dx[..., None]) + np.abs(_MOVES[:, 1] - dy[..., None])
     keep_out = np.where(np.arange(n) > 0, 1, 0)[:, None]  # [N, 1]: drone 0 only not onto
-    strict, relaxed = legal.copy(), legal.copy()
+    strict = legal.copy()
     strict[..., :4] &= dist > keep_out
-    relaxed[..., :4] &= dist > 0
-    pick = np.where(strict.any(-1, keepdims=True), strict, relaxed)
-    return np.where(pick.any(-1, keepdims=True), pick, legal)
+    stay = np.zeros_like(legal)
+    stay[..., 4] = True  # LAND: lands on the own zone, elsewhere it stays put
+    return np.where(strict.any(-1, keepdims=True), strict, stay)
 
 
 def give_way_torch(legal: torch.Tensor, obs: torch.Tensor, width: int, height: int) -> torch.Tensor:
@@ -104,11 +105,11 @@ def give_way_torch(legal: torch.Tensor, obs: torch.Tensor, width: int, height: i
     moves = torch.from_numpy(_MOVES)
     dist = (moves[:, 0] - dx[..., None]).abs() + (moves[:, 1] - dy[..., None]).abs()
     keep_out = (torch.arange(n) > 0).long()[:, None]
-    ok_strict = torch.cat([dist > keep_out, torch.ones_like(dist[..., :1], dtype=torch.bool)], -1)
-    ok_relaxed = torch.cat([dist > 0, torch.ones_like(dist[..., :1], dtype=torch.bool)], -1)
-    strict, relaxed = legal & ok_strict, legal & ok_relaxed
-    pick = torch.where(strict.any(-1, keepdim=True), strict, relaxed)
-    return torch.where(pick.any(-1, keepdim=True), pick, legal)
+    ok = torch.cat([dist > keep_out, torch.ones_like(dist[..., :1], dtype=torch.bool)], -1)
+    strict = legal & ok
+    stay = torch.zeros_like(legal)
+    stay[..., 4] = True
+    return torch.where(strict.any(-1, keepdim=True), strict, stay)
 
 
 _REVERSE = np.array([1, 0, 3, 2], dtype=np.int64)  # UP<->DOWN, LEFT<->RIGHT
