@@ -284,3 +284,16 @@ def test_a_widened_blip_brings_the_curve_that_far_towards_it():
                 assert r[0, 0] == pytest.approx(line[11], abs=1e-5)
             else:  # cells towards the blip at its step
                 assert r[0, 0, 0] / 2.0 == pytest.approx(want, abs=0.005)
+
+
+def test_a_blip_after_a_run_is_reached_as_far_though_the_cells_behind_pull_back():
+    # running east into the blip and straight back: the cells behind pull the plain
+    # curve back to 0.16 of a cell past the turning cell; widened, it reaches 0.45
+    line = _path([(1, 0)] * 10 + [(1, 0), (-1, 0)] + [(0, 0)] * 10)
+    for reach, want in ((0.0, 0.16), (0.45, 0.45)):
+        pacer = Pacer(GaussianPath(1.3), LIMITS, blip_reach=reach)
+        pacer.reset(line[:1])
+        for k in range(1, 8):
+            pacer.commit(line[k : k + 1], line[None, k + 1 : k + 15])
+        r, _, _ = pacer.path.evaluate(*pacer.points(), np.array([11.0]))
+        assert (r[0, 0, 0] - line[10, 0]) / 2.0 == pytest.approx(want, abs=0.03)

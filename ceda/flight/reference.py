@@ -362,20 +362,34 @@ class Pacer:
 
     def _widen_blips(self, pts: np.ndarray) -> np.ndarray:
         """A one-step blip (the steps before and after it on one cell, a held cell's step
-        off and back) pulled out so that the curve reaches ``blip_reach`` of the way to
-        it: the kernel alone reaches its weight at 0 (0.31 at sigma 1.3), and for the tick
-        the world's cell is the blip's the vehicle is then ~2 m from it."""
-        sigma = self.path.sigma
-        g0 = 1.0 / (sigma * math.sqrt(2.0 * math.pi))
-        gain = self.blip_reach / g0
-        if gain <= 1.0:
-            return pts
+        off and back) pulled out along its step so that the curve, at the blip's world
+        step, reaches ``blip_reach`` of the way to it: the kernel alone reaches its weight
+        at 0 (0.31 at sigma 1.3) where the drone stood before, less where it came running
+        from the other side (the cells behind pull the curve back), and for the tick the
+        world's cell is the blip's the vehicle was then ~2 m from it."""
         prev, mid, nxt = pts[:, :-2], pts[:, 1:-1], pts[:, 2:]
         same = np.all(np.abs(prev - nxt) < 1e-9, axis=-1)
         off = np.any(np.abs(mid - prev) > 1e-9, axis=-1)
-        blip = (same & off)[..., None]
+        blips = np.argwhere(same & off)
+        if blips.size == 0:
+            return pts
+        sigma, reach = self.path.sigma, self.path.reach
+        lags = np.arange(-reach, reach + 1)
+        g = np.exp(-0.5 * (lags / sigma) ** 2) / (sigma * math.sqrt(2.0 * math.pi))
+        g0 = float(g[reach])
+        last = pts.shape[1] - 1
         out = pts.copy()
-        out[:, 1:-1] = np.where(blip, prev + gain * (mid - prev), mid)
+        for i, m in blips:
+            j = int(m) + 1  # the blip's control point
+            base, step = pts[i, j - 1], pts[i, j] - pts[i, j - 1]
+            size = float(np.hypot(*step))
+            axis = step / size
+            near = pts[i, np.clip(j + lags, 0, last)]  # the kernel's points, edges repeated
+            along = ((near - base) @ axis) * g
+            others = float(along.sum() - along[reach])
+            want = (self.blip_reach * size - others) / g0
+            if want > size:  # only ever pulled further out
+                out[i, j] = base + axis * want
         return out
 
     def commit(self, cells: np.ndarray, ahead: np.ndarray) -> None:
