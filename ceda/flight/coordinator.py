@@ -137,7 +137,7 @@ class FlightConfig:
     jerk_m_s3: float = 16.0  # how fast the reference's acceleration may build up
     # how far (cells) the path curve reaches towards a one-step blip (a step off a cell and
     # straight back; 0: as the kernel smooths it, ~0.3 cells); None: 0.45 "paced" (chosen
-    # on validation seeds, docs/flight.md, "One-step reversals"), 0 "fixed" / "hold"
+    # on validation seeds: docs/flight.md, "How the design was chosen"), 0 "fixed" / "hold"
     blip_reach_cells: float | None = None
     lead_s: float = 0.3  # the acceleration feed-forward leads by the attitude response
     # PX4's velocity loop subtracts MPC_XY_VEL_D_ACC (0.2) x the measured acceleration: the
