@@ -80,3 +80,23 @@ def test_the_shipped_set_policy_beats_the_schedulers_where_positioning_matters()
     theirs = summarize(run_episodes(resolve_policy("smart_nnpw", cfg), cfg, 8, seed=100_000))
     assert ours["eta"]["mean"] >= theirs["eta"]["mean"]
     assert ours["drone_collisions"]["mean"] == 0
+
+
+def test_the_shipped_primitive_move_network_loads_and_flies_without_collisions():
+    """``ceda-paper``: the paper's algorithm on primitive moves (guided preset). Measured
+    when shipped (docs/model-card.md, "ceda-paper"); here: it loads with weights_only, its
+    signature names the guidance extras, and on baseline seeds 0..7 it delivers and no
+    two drones ever collide (the give-way mask makes that a rule, not luck)."""
+    path = shipped_checkpoint("ceda-paper")
+    assert path.stat().st_size < 5 * 2**20
+    data = load_checkpoint(path)
+    assert data["config"]["action_space"] == "primitive"
+    assert data["signature"]["obs_features"] == "guidance"
+    assert data["config"]["give_way"] and data["config"]["no_reversal"]
+    cfg = EnvConfig.scenario("baseline")
+    chance = summarize(run_episodes(resolve_policy("random", cfg), cfg, SEEDS, seed=0))
+    for execution in ("centralized", "decentralized"):
+        s = summarize(run_episodes(resolve_policy("ceda-paper", cfg, execution), cfg, SEEDS, 0))
+        assert s["drone_collisions"]["mean"] == 0 and s["obstacle_collisions"]["mean"] == 0
+        assert s["eta"]["mean"] > chance["eta"]["mean"] + 0.2
+        assert s["delivered"]["mean"] >= 3.0

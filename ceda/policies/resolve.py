@@ -17,11 +17,14 @@ SHIPPED = {
     # the earlier fixed-slot network on target choices, N = 2 and M = 8 only
     # (docs/model-card.md, "ceda-targets")
     "ceda-targets": Path(__file__).with_name("shipped") / "ceda_targets.pt",
+    # the paper's algorithm on primitive moves, guided preset (docs/model-card.md,
+    # "ceda-paper"), N = 2 and M = 8 only
+    "ceda-paper": Path(__file__).with_name("shipped") / "ceda_paper.pt",
 }
 
 
 def shipped_checkpoint(name: str) -> Path:
-    """The checkpoint file of a shipped policy (``ceda``, ``ceda-targets``)."""
+    """The checkpoint file of a shipped policy (``ceda``, ``ceda-targets``, ``ceda-paper``)."""
     if name not in SHIPPED:
         raise CedaError(f"{name!r} is not a shipped policy: choose one of {', '.join(SHIPPED)}")
     path = SHIPPED[name]
