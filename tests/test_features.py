@@ -19,6 +19,7 @@ from ceda.env.types import NUM_ACTIONS, Action, PatientStatus
 from ceda.errors import ConfigError
 from ceda.experiments.evaluate import run_episodes
 from tests.conftest import quiet_config
+from tests.test_agents import tiny
 
 STEP = {Action.UP: (0, 1), Action.DOWN: (0, -1), Action.LEFT: (-1, 0), Action.RIGHT: (1, 0)}
 
@@ -100,24 +101,8 @@ def test_reset_forgets_the_previous_action_of_the_reset_worlds_only():
 
 
 def guided_tiny(**over) -> TrainConfig:
-    env = quiet_config(num_patients=2, n_init=2, horizon=12, num_obstacles=4).to_dict()
-    base = dict(
-        preset="guided",
-        episodes=4,
-        num_envs=2,
-        batch_size=8,
-        learning_starts=8,
-        buffer_size=500,
-        hidden=[16],
-        eval_every=0,
-        eval_episodes=2,
-        checkpoint_every=2,
-        mask_actions=True,
-        obs_features="guidance",
-        env=env,
-    )
-    base.update(over)
-    return TrainConfig.from_dict(base)
+    guided = dict(preset="guided", episodes=4, num_envs=2, mask_actions=True)
+    return tiny(**{**guided, "obs_features": "guidance", **over})
 
 
 def test_guided_training_stores_the_extras_and_its_checkpoint_plays(tmp_path):

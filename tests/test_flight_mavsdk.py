@@ -320,19 +320,24 @@ def _servers_on(ports: list[int]) -> list[int]:
     return pids
 
 
+def _fly_command(r: Rig, grpc: int, out: Path, *extra: str) -> list[str]:
+    """``ceda fly`` against the rig's two test vehicles, one Smart EDF episode, as a
+    subprocess command line."""
+    return [
+        sys.executable, "-m", "ceda.cli.main", "fly", "--backend", "mavsdk",
+        "--url", f"udpin://0.0.0.0:{r.ports[0]}", "--url", f"udpin://0.0.0.0:{r.ports[1]}",
+        "--grpc-port", str(grpc), "--speed-factor", str(SPEED), "--episodes", "1",
+        "--altitude", "2.5", "--policy", "smart_edf", "--out", str(out), *extra,
+    ]  # fmt: skip
+
+
 @pytest.mark.slow
 def test_ctrl_c_to_the_process_group_lands_the_vehicles(tmp_path):
     """A terminal's Ctrl-C is SIGINT to the whole foreground process group: ceda and
     anything in its group. The landing must still reach the vehicles."""
     r = Rig()
     grpc = _free_port(socket.SOCK_STREAM)
-    cmd = [
-        sys.executable, "-m", "ceda.cli.main", "fly", "--backend", "mavsdk",
-        "--url", f"udpin://0.0.0.0:{r.ports[0]}", "--url", f"udpin://0.0.0.0:{r.ports[1]}",
-        "--grpc-port", str(grpc), "--speed-factor", str(SPEED), "--episodes", "1",
-        "--altitude", "2.5", "--telemetry-timeout", "2", "--policy", "smart_edf",
-        "--out", str(tmp_path),
-    ]  # fmt: skip
+    cmd = _fly_command(r, grpc, tmp_path, "--telemetry-timeout", "2")
     # its own session: the process group we signal is ceda's, not pytest's
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
@@ -394,12 +399,7 @@ def test_a_killed_ceda_fly_leaves_no_mavsdk_server_behind(tmp_path):
     or they keep the gRPC ports and the vehicles' links of the next run."""
     r = Rig()
     grpc = _free_port(socket.SOCK_STREAM)
-    cmd = [
-        sys.executable, "-m", "ceda.cli.main", "fly", "--backend", "mavsdk",
-        "--url", f"udpin://0.0.0.0:{r.ports[0]}", "--url", f"udpin://0.0.0.0:{r.ports[1]}",
-        "--grpc-port", str(grpc), "--speed-factor", str(SPEED), "--episodes", "1",
-        "--altitude", "2.5", "--policy", "smart_edf", "--quiet", "--out", str(tmp_path),
-    ]  # fmt: skip
+    cmd = _fly_command(r, grpc, tmp_path, "--quiet")
     proc = subprocess.Popen(
         cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
     )

@@ -35,12 +35,10 @@ import torch
 
 from ceda.agents.masking import (
     give_way,
-    give_way_torch,
     legal_actions,
     legal_actions_torch,
     neighbour_slots,
     no_reversal,
-    no_reversal_torch,
 )
 from ceda.config import EnvConfig
 from ceda.env.observation import ObservationLayout
@@ -101,12 +99,11 @@ class PrimitiveActions:
     def legal_torch(self, obs: torch.Tensor) -> torch.Tensor | None:
         if not self.mask:
             return None
-        legal = legal_actions_torch(obs, self._slots)
-        if self.give_way is not None:
-            legal = give_way_torch(legal, obs, *self.give_way)
-        if self.no_reversal:
-            legal = no_reversal_torch(legal, obs[..., -NUM_ACTIONS:])
-        return legal
+        if self.give_way is None and not self.no_reversal:
+            return legal_actions_torch(obs, self._slots)
+        # the drone-order rules live once, in NumPy: a replay batch is CPU memory, so the
+        # round trip shares it and costs microseconds per update
+        return torch.from_numpy(self.legal(obs.numpy()))
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         pass

@@ -94,24 +94,6 @@ def give_way(legal: np.ndarray, obs: np.ndarray, width: int, height: int) -> np.
     return np.where(strict.any(-1, keepdims=True), strict, stay)
 
 
-def give_way_torch(legal: torch.Tensor, obs: torch.Tensor, width: int, height: int) -> torch.Tensor:
-    """:func:`give_way` on tensors."""
-    n = obs.shape[-2]
-    if n < 2:
-        return legal
-    i = AGENT_FEATURES.index("partner_dx")
-    dx = torch.round(obs[..., i] * width).long()
-    dy = torch.round(obs[..., i + 1] * height).long()
-    moves = torch.from_numpy(_MOVES)
-    dist = (moves[:, 0] - dx[..., None]).abs() + (moves[:, 1] - dy[..., None]).abs()
-    keep_out = (torch.arange(n) > 0).long()[:, None]
-    ok = torch.cat([dist > keep_out, torch.ones_like(dist[..., :1], dtype=torch.bool)], -1)
-    strict = legal & ok
-    stay = torch.zeros_like(legal)
-    stay[..., 4] = True
-    return torch.where(strict.any(-1, keepdim=True), strict, stay)
-
-
 _REVERSE = np.array([1, 0, 3, 2], dtype=np.int64)  # UP<->DOWN, LEFT<->RIGHT
 
 
@@ -123,11 +105,3 @@ def no_reversal(legal: np.ndarray, prev: np.ndarray) -> np.ndarray:
     strict = legal.copy()
     strict[..., :4] &= ~(prev[..., _REVERSE] > 0.5)
     return np.where(strict.any(-1, keepdims=True), strict, legal)
-
-
-def no_reversal_torch(legal: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
-    """:func:`no_reversal` on tensors."""
-    back = prev[..., torch.from_numpy(_REVERSE)] > 0.5
-    ok = torch.cat([~back, torch.ones_like(back[..., :1])], -1)
-    strict = legal & ok
-    return torch.where(strict.any(-1, keepdim=True), strict, legal)

@@ -50,6 +50,12 @@ class GaussianPath:
         """Control points needed on each side of ``floor(s)``."""
         return self.reach + 1
 
+    def weights(self, x: np.ndarray) -> np.ndarray:
+        """The kernel at offsets ``x`` (world steps from a control point)."""
+        return np.exp(-0.5 * x * x / (self.sigma * self.sigma)) / (
+            self.sigma * math.sqrt(2.0 * math.pi)
+        )
+
     def evaluate(
         self, pts: np.ndarray, j0: int, s: np.ndarray | float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -63,7 +69,7 @@ class GaussianPath:
         j = base[:, None] + np.arange(2 * self.reach + 2)[None, :]  # [M, W]
         x = s[:, None] - j
         var = self.sigma * self.sigma
-        g = np.exp(-0.5 * x * x / var) / (self.sigma * math.sqrt(2.0 * math.pi))
+        g = self.weights(x)
         g1 = -x / var * g
         g2 = (x * x / var - 1.0) / var * g
         last = pts.shape[1] - 1
@@ -373,9 +379,9 @@ class Pacer:
         blips = np.argwhere(same & off)
         if blips.size == 0:
             return pts
-        sigma, reach = self.path.sigma, self.path.reach
+        reach = self.path.reach
         lags = np.arange(-reach, reach + 1)
-        g = np.exp(-0.5 * (lags / sigma) ** 2) / (sigma * math.sqrt(2.0 * math.pi))
+        g = self.path.weights(lags.astype(np.float64))
         g0 = float(g[reach])
         last = pts.shape[1] - 1
         out = pts.copy()
