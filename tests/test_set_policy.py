@@ -285,4 +285,39 @@ def test_train_set_names_an_unknown_world_distribution(tmp_path):
 
     result = CliRunner().invoke(app, ["train-set", "--out", str(tmp_path / "r"), "--worlds", "v9"])
     assert result.exit_code == 2
-    assert "--worlds 'v9' is unknown: choose one of v1, v2" in result.output
+    assert "--worlds 'v9' is unknown: choose one of v1, v2, v3" in result.output
+
+
+def test_init_starts_a_run_from_a_checkpoint_and_a_misfit_names_the_size(tmp_path):
+    from ceda.agents.checkpoint import save_checkpoint
+    from ceda.agents.set_policy import set_payload
+    from ceda.agents.set_train import start_from
+
+    torch.manual_seed(3)
+    donor = SetQNetwork(16, 2, False)
+    save_checkpoint(tmp_path / "donor.pt", set_payload(donor, {}))
+    net = SetQNetwork(16, 2, False)
+    assert not torch.equal(net.state_dict()["me.0.weight"], donor.state_dict()["me.0.weight"])
+    start_from(net, tmp_path / "donor.pt")
+    for k, v in donor.state_dict().items():
+        assert torch.equal(net.state_dict()[k], v), k
+    with pytest.raises(CheckpointError, match="d: checkpoint has 16, config needs 32"):
+        start_from(SetQNetwork(32, 2, False), tmp_path / "donor.pt")
+    save_checkpoint(tmp_path / "other.pt", {"model": {}, "config": {}, "signature": {}})
+    with pytest.raises(CheckpointError, match="not a token-set"):
+        start_from(net, tmp_path / "other.pt")
+    with pytest.raises(ConfigError, match=r"eps_start = 1.5 is out of range \[0, 1\]"):
+        SetTrainConfig(eps_start=1.5)
+
+
+def test_v3_worlds_add_overload_and_no_calm_worlds():
+    from ceda.agents.worlds import DISTRIBUTIONS
+
+    r = RewardConfig()
+    rng = np.random.default_rng(1)
+    worlds = [DISTRIBUTIONS["v3"].sample(rng, r) for _ in range(400)]
+    load = np.array([w.spawn_interval * w.num_drones for w in worlds])
+    assert (load <= 30).mean() > 0.2 and (load <= 20).any()
+    # the only slow-spawn worlds are the paper's own (8 patients, t_max 250): no calm ones
+    slow = [w for w in worlds if w.spawn_interval >= 60]
+    assert slow and all(w.num_patients == 8 and w.t_max == 250 for w in slow)

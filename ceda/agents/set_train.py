@@ -26,7 +26,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ceda.agents.checkpoint import load_checkpoint, save_checkpoint
+from ceda.agents.checkpoint import (
+    CheckpointError,
+    differences,
+    load_checkpoint,
+    save_checkpoint,
+)
 from ceda.agents.set_network import SetQNetwork
 from ceda.agents.set_policy import SetPolicy, set_payload
 from ceda.agents.tokens import F_ME, F_PARTNER, F_PATIENT, F_STAGE, Tokens
@@ -66,6 +71,8 @@ class SetTrainConfig:
     eval_episodes: int = 4  # per validation scenario
     eval_seed: int = 100_000
     threads: int = 1
+    # a token-set checkpoint whose weights start the run (fine-tuning); "" starts fresh
+    init: str = ""
     distribution: WorldDistribution = field(default_factory=WorldDistribution)
     # the training reward: the paper's terms without the shaping toward the nearest
     # patient and the clean-cell bonus (the executor flies the paths), plus the abandon
@@ -83,6 +90,12 @@ class SetTrainConfig:
             raise ConfigError(f"gamma = {self.gamma} is out of range (0, 1]")
         if self.minutes < 0:
             raise ConfigError(f"minutes = {self.minutes} is out of range [0, inf)")
+        for name in ("eps_start", "eps_end"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ConfigError(f"{name} = {v} is out of range [0, 1]")
+        if self.eval_episodes < 1:
+            raise ConfigError(f"eval_episodes = {self.eval_episodes} is out of range [1, inf)")
 
 
 class TokenReplay:
@@ -248,6 +261,9 @@ def train_set(cfg: SetTrainConfig, out: str | Path, resume: bool = False, quiet:
         c = SetCounters(**ck["counters"])
         rng.bit_generator.state = json.loads(ck["rng"])
     else:
+        if cfg.init:
+            start_from(net, cfg.init)
+            target.load_state_dict(net.state_dict())
         out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1) + "\n")
     log = _Log(out, resume)
@@ -275,6 +291,8 @@ def train_set(cfg: SetTrainConfig, out: str | Path, resume: bool = False, quiet:
         payload["decide_every"] = cfg.decide_every
         save_checkpoint(out / "checkpoint.pt", payload)
 
+    if cfg.init and not resume:  # round 0: the starting network's validation score
+        _evaluate(cfg, net, c, log, out, wall())
     while budget_left():
         frac = min(progress() / cfg.eps_fraction, 1.0)
         eps = cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
@@ -295,6 +313,18 @@ def train_set(cfg: SetTrainConfig, out: str | Path, resume: bool = False, quiet:
     log.close()
     c.wall_s = wall()
     return c
+
+
+def start_from(net: SetQNetwork, path: str | Path) -> None:
+    """Load the weights of token-set checkpoint ``path`` into ``net`` (same sizes)."""
+    data = load_checkpoint(path)
+    if data.get("kind") != "set":
+        raise CheckpointError(f"--init {str(path)!r} is not a token-set CEDA network")
+    found = {"d": int(data["d"]), "heads": int(data["heads"]), "mix": bool(data.get("mix", True))}
+    diff = differences({"d": net.d, "heads": net.heads, "mix": net.mix}, found)
+    if diff:
+        raise CheckpointError(f"--init {str(path)!r} does not fit this run: " + "; ".join(diff))
+    net.load_state_dict(data["model"])
 
 
 def play_round(cfg, world, seeds, policy, target, opt, buf, c, rng, eps) -> dict[str, Any]:

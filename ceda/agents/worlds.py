@@ -43,6 +43,9 @@ class WorldDistribution:
     # rounds did; `surge` has 20)
     p_overload: float = 0.0
     overload_interval: tuple[int, int] = (16, 30)
+    # the fleet of an overloaded world (v3: 2-3, since with more drones the spawn
+    # interval's floor of 10 steps keeps the per-drone interval above 30)
+    overload_drones: tuple[int, int] | None = None
     # v2 (off in v1): a share of calm worlds, few patients with long timers arriving
     # slowly (`sparse_patients`-like, which v1 met only in its paper rounds)
     p_calm: float = 0.0
@@ -78,6 +81,8 @@ class WorldDistribution:
         }
         if self.p_overload > 0.0 and rng.random() < self.p_overload:
             lo, hi = self.spawn_interval
+            if self.overload_drones is not None:
+                fields["num_drones"] = i(self.overload_drones)
             per = i(self.overload_interval) / fields["num_drones"]
             fields["spawn_interval"] = int(np.clip(round(per), lo, hi))
         elif self.p_calm > 0.0 and rng.random() < self.p_calm:
@@ -100,6 +105,9 @@ class WorldDistribution:
 DISTRIBUTIONS: dict[str, WorldDistribution] = {
     "v1": WorldDistribution(),
     "v2": WorldDistribution(p_overload=0.25, p_calm=0.12),
+    # v1 plus overload only: v2 moved `surge` with its overloaded worlds, and its calm
+    # ones did not show on validation seeds
+    "v3": WorldDistribution(p_overload=0.35, overload_drones=(2, 3)),
 }
 
 

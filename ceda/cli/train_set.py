@@ -24,8 +24,16 @@ def train_set_cmd(
     num_envs: Annotated[int, typer.Option(help="Episodes played together per round.")] = 16,
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
     worlds: Annotated[
-        str, typer.Option(help="The world distribution: v1 (the shipped run's) or v2.")
+        str, typer.Option(help="The world distribution: v1 (the shipped run's), v2 or v3.")
     ] = "v1",
+    init: Annotated[
+        Path | None, typer.Option(help="Start from this token-set checkpoint's weights.")
+    ] = None,
+    eps_start: Annotated[float, typer.Option(help="Exploration rate at the start.")] = 1.0,
+    eval_episodes: Annotated[
+        int, typer.Option(help="Validation episodes per scenario at each evaluation.")
+    ] = 4,
+    eval_every: Annotated[int, typer.Option(help="Rounds between validation evaluations.")] = 20,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out.")] = False,
     quiet: Annotated[bool, typer.Option(help="No per-round line.")] = False,
 ) -> None:
@@ -56,6 +64,10 @@ def train_set_cmd(
                 num_envs=num_envs,
                 seed=seed,
                 distribution=DISTRIBUTIONS[worlds],
+                init="" if init is None else str(init),
+                eps_start=eps_start,
+                eval_episodes=eval_episodes,
+                eval_every=eval_every,
             )
         c = train_set(cfg, out, resume=resume, quiet=quiet)
     except CedaError as exc:
