@@ -8,6 +8,8 @@ import json
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ceda.agents.checkpoint import CheckpointError
 from ceda.agents.positions import PositionActions, staging_cells
@@ -321,3 +323,53 @@ def test_v3_worlds_add_overload_and_no_calm_worlds():
     # the only slow-spawn worlds are the paper's own (8 patients, t_max 250): no calm ones
     slow = [w for w in worlds if w.spawn_interval >= 60]
     assert slow and all(w.num_patients == 8 and w.t_max == 250 for w in slow)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(3, 9), st.integers(3, 9), st.integers(0, 2**31 - 1), st.floats(0.0, 0.9))
+def test_nearest_calm_is_a_calm_cell_at_the_least_manhattan_distance(h, w, seed, p):
+    from ceda.agents.positions import nearest_calm
+
+    calm = np.random.default_rng(seed).random((h, w)) > p
+    out = nearest_calm(calm)
+    ys, xs = np.divmod(np.arange(h * w), w)
+    if not calm.any():
+        assert (out == np.arange(h * w)).all()
+        return
+    cy, cx = np.nonzero(calm)
+    best = (np.abs(xs[:, None] - cx[None]) + np.abs(ys[:, None] - cy[None])).min(1)
+    oy, ox = np.divmod(out, w)
+    assert calm.reshape(-1)[out].all()
+    assert ((np.abs(ox - xs) + np.abs(oy - ys)) == best).all()
+
+
+def test_calm_stages_wait_out_of_the_wind_and_the_checkpoint_says_so(tmp_path):
+    cfg = small(num_drones=2, num_wind_zones=2, wind_radius=2, horizon=90)
+    net = SetQNetwork(d=16, heads=2)
+    policy = SetPolicy(net, calm_stages=True)
+    env = VecDroneDeliveryEnv(3, cfg, seed=[3, 4, 5], autoreset=False)
+    policy.reset(env)
+    r, waited = cfg.view_radius, 0
+    obs = env.observations
+    for _ in range(80):
+        moves = policy.act(obs, env)
+        space = policy.space
+        assert space is not None and space.follower is not None
+        s = env.state
+        wind = s.wind[:, r : r + cfg.height, r : r + cfg.width].reshape(3, -1)
+        calm = ~wind & ~s.obstacles[:, r : r + cfg.height, r : r + cfg.width].reshape(3, -1)
+        cells = space.follower.extra_cells
+        # every staging and hold cell the follower flies to is calm where the map has one
+        assert np.take_along_axis(calm, cells, 1)[calm.any(1)].all()
+        waited += int((policy.choice >= cfg.num_patients).sum())
+        obs = env.step(moves).obs
+    assert waited > 0
+    # off by default, and a trained checkpoint carries the setting it was trained with
+    assert not SetPolicy(net).calm_stages
+    from ceda.agents.checkpoint import save_checkpoint
+    from ceda.agents.set_policy import set_payload
+
+    save_checkpoint(tmp_path / "c.pt", set_payload(net, {"calm_stages": True}))
+    assert SetPolicy.from_checkpoint(tmp_path / "c.pt").calm_stages
+    save_checkpoint(tmp_path / "p.pt", set_payload(net, {}))
+    assert not SetPolicy.from_checkpoint(tmp_path / "p.pt").calm_stages

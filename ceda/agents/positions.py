@@ -5,7 +5,13 @@ active); ``M`` hold the current cell; ``M + 1 + k`` fly to staging cell k and ho
 ``M + 1 + K`` go home and land (legal only while no patient is active or the battery is
 below ``b_low``; flown as "hold" while patients are still to come, as the smart baselines
 do). The staging cells are the free cells nearest to ``K = 5`` fixed points of the map
-(its centre and the centres of its quarters), found once per map.
+(its centre and the centres of its quarters), found once per map. With ``calm`` on, a
+drone waits at the free calm cell nearest its staging or hold cell instead, looked up
+again after every hazard refresh (the wind zones move onto the paths drones need, so a
+waiting drone draws them): waiting in wind drains three times the battery (SPEC §1), the
+measured reason the shipped network ran short before the last patient of
+``sparse_patients`` (docs/ceda-set.md). Off by default: the shipped ``ceda`` was trained
+without it.
 
 Moves come from the smart baselines' hazard-aware path follower
 (:class:`~ceda.policies.follower.BatchedFollower`, the staging cells and each drone's
@@ -20,6 +26,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.ndimage import distance_transform_cdt
 
 from ceda.agents.actions import checked_choices
 from ceda.env.types import PatientStatus
@@ -39,6 +46,16 @@ STAGING_POINTS: tuple[tuple[float, float], ...] = (
 )
 _ACTIVE = int(PatientStatus.ACTIVE)
 _PENDING = int(PatientStatus.PENDING)
+
+
+def nearest_calm(calm: np.ndarray) -> np.ndarray:
+    """``int64[H·W]``: for each flat cell, itself if ``calm`` (``bool[H, W]``) holds there,
+    else a calm cell nearest in Manhattan distance; every cell itself if none is calm."""
+    h, w = calm.shape
+    if not calm.any():
+        return np.arange(h * w, dtype=np.int64)
+    _, (iy, ix) = distance_transform_cdt(~calm, metric="taxicab", return_indices=True)
+    return (iy * w + ix).reshape(-1).astype(np.int64)
 
 
 def staging_cells(free: np.ndarray, points: tuple[tuple[float, float], ...]) -> np.ndarray:
@@ -62,18 +79,22 @@ class PositionActions:
         num_patients: int,
         low_battery: float,
         points: tuple[tuple[float, float], ...] = STAGING_POINTS,
+        calm: bool = False,
     ) -> None:
-        """``low_battery``: ``b_low`` as a fraction of the capacity."""
+        """``low_battery``: ``b_low`` as a fraction of the capacity; ``calm``: staging and
+        hold cells avoid wind cells."""
         self.m, self.k = num_patients, len(points)
         self.n = self.m + self.k + 2
         self.hold, self.land = self.m, self.m + self.k + 1
-        self.points = points
+        self.points, self.calm = points, calm
         self.low_battery = low_battery
         self.follower: BatchedFollower | None = None
         self.returning = np.zeros((0, 0), dtype=bool)  # [B, N] forced home (failsafe)
         self.anchor = np.zeros((0, 0), np.int64)  # [B, N] the cell a holding drone keeps
         self.stages = np.zeros((0, 0), np.int64)  # [B, K] flat staging cells
         self._stage_of: dict[int, np.ndarray] = {}  # per map (id of its GridGraph)
+        self._calm_table = np.zeros((0, 0), np.int64)  # [B, H·W] (calm: nearest calm cell)
+        self._calm_epoch = np.zeros(0, np.int64)  # [B] hazard epoch the table is of
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         b, n = env.num_envs, env.num_drones
@@ -86,9 +107,17 @@ class PositionActions:
         w = np.asarray(worlds, np.int64).reshape(-1)
         self.follower.forget(w)  # a reset world may have a new map
         self.returning[w] = False
+        if self._calm_epoch.shape[0] == b:
+            self._calm_epoch[w] = -1
         for e in w.tolist():
             self.stages[e] = self._stages(env, e)
         self.anchor[w] = self._here(env)[w]
+
+    def _calm(self, env: VecDroneDeliveryEnv, e: int) -> np.ndarray:
+        """``bool[H, W]``: world ``e``'s free cells outside every wind zone."""
+        r, h, w = env.cfg.view_radius, env.cfg.height, env.cfg.width
+        s = env.state
+        return ~s.obstacles[e, r : r + h, r : r + w] & ~s.wind[e, r : r + h, r : r + w]
 
     def _stages(self, env: VecDroneDeliveryEnv, e: int) -> np.ndarray:
         graph = env.graphs[e]
@@ -106,8 +135,24 @@ class PositionActions:
         if self.follower is None or self.returning.shape != env.state.landed.shape:
             self.reset(env)
         assert self.follower is not None
-        self.follower.extra_cells = np.concatenate([self.stages, self.anchor], axis=1)
+        cells = np.concatenate([self.stages, self.anchor], axis=1)
+        if self.calm:
+            cells = self._calm_of(env)[np.arange(len(cells))[:, None], cells]
+        self.follower.extra_cells = cells
         self.follower.sync(env)
+
+    def _calm_of(self, env: VecDroneDeliveryEnv) -> np.ndarray:
+        """``int64[B, H·W]`` nearest calm cells, redone where the hazards were refreshed
+        since the last look (or the world was reset)."""
+        b, t = env.num_envs, env.state.t
+        epoch = t // env.cfg.hazard_refresh
+        if self._calm_table.shape[0] != b:
+            self._calm_table = np.zeros((b, env.cfg.height * env.cfg.width), np.int64)
+            self._calm_epoch = np.full(b, -1, np.int64)
+        for e in np.flatnonzero(epoch != self._calm_epoch).tolist():
+            self._calm_table[e] = nearest_calm(self._calm(env, e))
+        self._calm_epoch = epoch.copy()
+        return self._calm_table
 
     @staticmethod
     def _here(env: VecDroneDeliveryEnv) -> np.ndarray:

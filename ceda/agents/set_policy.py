@@ -61,7 +61,11 @@ class SetPolicy:
         seed: int = 0,
         name: str = "ceda",
         decide_every: int = 10,
+        calm_stages: bool = False,
     ) -> None:
+        """``calm_stages``: staging and hold cells avoid wind cells
+        (:class:`~ceda.agents.positions.PositionActions`); a checkpoint says which its
+        network was trained with."""
         if execution not in EXECUTIONS:
             raise CedaError(f"execution {execution!r} is unknown: choose one of {EXECUTIONS}")
         for g in ablate:
@@ -74,7 +78,7 @@ class SetPolicy:
             epsilon,
             name,
         )
-        self.decide_every = decide_every
+        self.decide_every, self.calm_stages = decide_every, calm_stages
         self.clock = DecisionClock(decide_every)
         self.rng = np.random.default_rng(seed)
         self.space: PositionActions | None = None
@@ -107,6 +111,7 @@ class SetPolicy:
             ablate,
             name=f"ceda[{label}:{execution}]",
             decide_every=int(data.get("decide_every", 10)),
+            calm_stages=bool(data.get("calm_stages", False)),
         )
 
     # ------------------------------------------------------------------ episode
@@ -115,7 +120,9 @@ class SetPolicy:
         cfg = env.cfg
         fresh = self.space is None or self.space.m != cfg.num_patients or worlds is None
         if fresh or self.choice.shape != (env.num_envs, env.num_drones):
-            self.space = PositionActions(cfg.num_patients, cfg.low_battery / cfg.battery_capacity)
+            self.space = PositionActions(
+                cfg.num_patients, cfg.low_battery / cfg.battery_capacity, calm=self.calm_stages
+            )
             self.choice = np.full((env.num_envs, env.num_drones), cfg.num_patients, np.int64)
             worlds = None
         assert self.space is not None

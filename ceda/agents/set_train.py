@@ -67,6 +67,7 @@ class SetTrainConfig:
     eps_end: float = 0.05
     eps_fraction: float = 0.4  # of the rounds (or of the minutes, if nearer)
     decide_every: int = 10
+    calm_stages: bool = False  # staging and hold cells avoid wind (PositionActions)
     eval_every: int = 20  # rounds
     eval_episodes: int = 4  # per validation scenario
     eval_seed: int = 100_000
@@ -268,7 +269,9 @@ def train_set(cfg: SetTrainConfig, out: str | Path, resume: bool = False, quiet:
         write_text_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1) + "\n")
     log = _Log(out, resume)
     t0, wall0 = time.perf_counter(), c.wall_s
-    policy = SetPolicy(net, decide_every=cfg.decide_every, seed=cfg.seed)
+    policy = SetPolicy(
+        net, decide_every=cfg.decide_every, seed=cfg.seed, calm_stages=cfg.calm_stages
+    )
 
     def wall() -> float:
         return wall0 + time.perf_counter() - t0
@@ -288,7 +291,7 @@ def train_set(cfg: SetTrainConfig, out: str | Path, resume: bool = False, quiet:
         payload = set_payload(net, {"target": target.state_dict()})
         payload |= {"optimizer": opt.state_dict(), "counters": asdict(c)}
         payload |= {"rng": json.dumps(rng.bit_generator.state), "config": asdict(cfg)}
-        payload["decide_every"] = cfg.decide_every
+        payload["decide_every"], payload["calm_stages"] = cfg.decide_every, cfg.calm_stages
         save_checkpoint(out / "checkpoint.pt", payload)
 
     if cfg.init and not resume:  # round 0: the starting network's validation score
@@ -375,7 +378,9 @@ def _evaluate(cfg, net, c, log, out, wall) -> None:
     scores: dict[str, float] = {}
     for name in VALIDATION:
         world = scenario_config(name, cfg.reward)
-        policy = SetPolicy(copy.deepcopy(net), decide_every=cfg.decide_every)
+        policy = SetPolicy(
+            copy.deepcopy(net), decide_every=cfg.decide_every, calm_stages=cfg.calm_stages
+        )
         recs = run_episodes(
             policy, world, cfg.eval_episodes, seed=cfg.eval_seed, num_envs=cfg.eval_episodes
         )
@@ -384,7 +389,8 @@ def _evaluate(cfg, net, c, log, out, wall) -> None:
     log.evaluation(c, scores, score, wall)
     if score > c.best_score:
         c.best_score, c.best_round = score, c.rounds_done
-        payload = set_payload(net, {"counters": asdict(c), "decide_every": cfg.decide_every})
+        extra = {"counters": asdict(c), "decide_every": cfg.decide_every}
+        payload = set_payload(net, extra | {"calm_stages": cfg.calm_stages})
         save_checkpoint(out / "best.pt", payload)
 
 

@@ -34,6 +34,9 @@ def train_set_cmd(
         int, typer.Option(help="Validation episodes per scenario at each evaluation.")
     ] = 4,
     eval_every: Annotated[int, typer.Option(help="Rounds between validation evaluations.")] = 20,
+    calm_stages: Annotated[
+        bool, typer.Option(help="Staging and hold cells avoid wind cells.")
+    ] = False,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out.")] = False,
     quiet: Annotated[bool, typer.Option(help="No per-round line.")] = False,
 ) -> None:
@@ -68,6 +71,7 @@ def train_set_cmd(
                 eps_start=eps_start,
                 eval_episodes=eval_episodes,
                 eval_every=eval_every,
+                calm_stages=calm_stages,
             )
         c = train_set(cfg, out, resume=resume, quiet=quiet)
     except CedaError as exc:
