@@ -369,7 +369,38 @@ def test_calm_stages_wait_out_of_the_wind_and_the_checkpoint_says_so(tmp_path):
     from ceda.agents.checkpoint import save_checkpoint
     from ceda.agents.set_policy import set_payload
 
-    save_checkpoint(tmp_path / "c.pt", set_payload(net, {"calm_stages": True}))
-    assert SetPolicy.from_checkpoint(tmp_path / "c.pt").calm_stages
+    save_checkpoint(tmp_path / "c.pt", set_payload(net, {"calm_stages": True, "home_waits": True}))
+    loaded = SetPolicy.from_checkpoint(tmp_path / "c.pt")
+    assert loaded.calm_stages and loaded.home_waits
     save_checkpoint(tmp_path / "p.pt", set_payload(net, {}))
-    assert not SetPolicy.from_checkpoint(tmp_path / "p.pt").calm_stages
+    plain = SetPolicy.from_checkpoint(tmp_path / "p.pt")
+    assert not plain.calm_stages and not plain.home_waits
+
+
+@pytest.mark.parametrize("home_waits", [False, True])
+def test_a_refused_landing_holds_here_or_waits_by_the_zone(home_waits):
+    cfg = small(
+        num_drones=1,
+        landing_zones=((0, 0),),
+        num_obstacles=0,
+        n_init=0,
+        spawn_interval=10_000,  # patients always still to come: "land" is refused
+        num_signal_zones=0,
+        num_wind_zones=0,
+        horizon=80,
+    )
+    env = VecDroneDeliveryEnv(1, cfg, seed=0, autoreset=False)
+    env.reset(seed=0)
+    space = PositionActions(cfg.num_patients, 0.2, home_waits=home_waits)
+    space.reset(env)
+    start = env.state.pos[0, 0].copy()
+    decided = np.array([True])
+    for _ in range(40):
+        env.step(space.to_moves(np.array([[space.land]]), env, decided))
+        decided = np.array([False])
+    assert not env.state.landed[0, 0]
+    pos = env.state.pos[0, 0]
+    if home_waits:
+        assert abs(pos[0]) + abs(pos[1]) <= 1  # hovering by the zone at (0, 0)
+    else:
+        assert abs(pos[0] - start[0]) + abs(pos[1] - start[1]) <= 1  # kept its cell

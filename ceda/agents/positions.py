@@ -10,8 +10,10 @@ drone waits at the free calm cell nearest its staging or hold cell instead, look
 again after every hazard refresh (the wind zones move onto the paths drones need, so a
 waiting drone draws them): waiting in wind drains three times the battery (SPEC §1), the
 measured reason the shipped network ran short before the last patient of
-``sparse_patients`` (docs/ceda-set.md). Off by default: the shipped ``ceda`` was trained
-without it.
+``sparse_patients`` (docs/ceda-set.md). With ``home_waits`` on, "land" chosen while
+patients are still to come flies home and hovers by the own zone (how the routing
+planners wait) instead of holding the current cell. Both are off by default: the shipped
+``ceda`` was trained without them.
 
 Moves come from the smart baselines' hazard-aware path follower
 (:class:`~ceda.policies.follower.BatchedFollower`, the staging cells and each drone's
@@ -80,13 +82,14 @@ class PositionActions:
         low_battery: float,
         points: tuple[tuple[float, float], ...] = STAGING_POINTS,
         calm: bool = False,
+        home_waits: bool = False,
     ) -> None:
         """``low_battery``: ``b_low`` as a fraction of the capacity; ``calm``: staging and
-        hold cells avoid wind cells."""
+        hold cells avoid wind cells; ``home_waits``: a refused landing waits by the zone."""
         self.m, self.k = num_patients, len(points)
         self.n = self.m + self.k + 2
         self.hold, self.land = self.m, self.m + self.k + 1
-        self.points, self.calm = points, calm
+        self.points, self.calm, self.home_waits = points, calm, home_waits
         self.low_battery = low_battery
         self.follower: BatchedFollower | None = None
         self.returning = np.zeros((0, 0), dtype=bool)  # [B, N] forced home (failsafe)
@@ -192,18 +195,19 @@ class PositionActions:
         serve = (choice < m) & active & ~self.returning
         pending = (s.status == _PENDING).any(axis=1)
         land = self.returning | ((choice == self.land) & ~pending[:, None])
+        wait_home = (choice == self.land) & ~land & self.home_waits
         stage = (choice > m) & (choice < self.land) & ~land
         # target slots of the follower: own zone i, patient N + j, stage N + M + k,
         # own cell at the last decision N + M + K + i (a served patient or a refused land
         # holds there too)
         hold_slot = n + m + self.k + np.arange(n)[None, :]
         target = np.where(serve, n + slot, np.where(stage, n + m + choice - m - 1, hold_slot))
-        target = np.where(land, np.arange(n)[None, :], target)
+        target = np.where(land | wait_home, np.arange(n)[None, :], target)
         cell = f.slot_cells[np.arange(b)[:, None], target]
         nbr = f.neighbours(here)
-        act = f.drive(here, target, cell, np.zeros_like(land), airborne, nbr)
+        act = f.drive(here, target, cell, wait_home, airborne, nbr)
         # arrived at a stage or hold cell: keep it by stepping to a free neighbour and back
-        keep = ~serve & ~land & (here == cell) & airborne
+        keep = ~serve & ~land & ~wait_home & (here == cell) & airborne
         if keep.any():
             act = f.step_off(here, keep, act, nbr)
         return f.separate(here, target, act, airborne, nbr)

@@ -62,8 +62,10 @@ class SetPolicy:
         name: str = "ceda",
         decide_every: int = 10,
         calm_stages: bool = False,
+        home_waits: bool = False,
     ) -> None:
-        """``calm_stages``: staging and hold cells avoid wind cells
+        """``calm_stages``: staging and hold cells avoid wind cells; ``home_waits``: "land"
+        while patients are to come waits by the own zone
         (:class:`~ceda.agents.positions.PositionActions`); a checkpoint says which its
         network was trained with."""
         if execution not in EXECUTIONS:
@@ -79,6 +81,7 @@ class SetPolicy:
             name,
         )
         self.decide_every, self.calm_stages = decide_every, calm_stages
+        self.home_waits = home_waits
         self.clock = DecisionClock(decide_every)
         self.rng = np.random.default_rng(seed)
         self.space: PositionActions | None = None
@@ -112,6 +115,7 @@ class SetPolicy:
             name=f"ceda[{label}:{execution}]",
             decide_every=int(data.get("decide_every", 10)),
             calm_stages=bool(data.get("calm_stages", False)),
+            home_waits=bool(data.get("home_waits", False)),
         )
 
     # ------------------------------------------------------------------ episode
@@ -121,7 +125,10 @@ class SetPolicy:
         fresh = self.space is None or self.space.m != cfg.num_patients or worlds is None
         if fresh or self.choice.shape != (env.num_envs, env.num_drones):
             self.space = PositionActions(
-                cfg.num_patients, cfg.low_battery / cfg.battery_capacity, calm=self.calm_stages
+                cfg.num_patients,
+                cfg.low_battery / cfg.battery_capacity,
+                calm=self.calm_stages,
+                home_waits=self.home_waits,
             )
             self.choice = np.full((env.num_envs, env.num_drones), cfg.num_patients, np.int64)
             worlds = None

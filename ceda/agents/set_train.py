@@ -68,6 +68,7 @@ class SetTrainConfig:
     eps_fraction: float = 0.4  # of the rounds (or of the minutes, if nearer)
     decide_every: int = 10
     calm_stages: bool = False  # staging and hold cells avoid wind (PositionActions)
+    home_waits: bool = False  # "land" while patients are to come waits by the zone
     eval_every: int = 20  # rounds
     eval_episodes: int = 4  # per validation scenario
     eval_seed: int = 100_000
@@ -269,9 +270,7 @@ def train_set(cfg: SetTrainConfig, out: str | Path, resume: bool = False, quiet:
         write_text_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1) + "\n")
     log = _Log(out, resume)
     t0, wall0 = time.perf_counter(), c.wall_s
-    policy = SetPolicy(
-        net, decide_every=cfg.decide_every, seed=cfg.seed, calm_stages=cfg.calm_stages
-    )
+    policy = SetPolicy(net, seed=cfg.seed, **_execution(cfg))
 
     def wall() -> float:
         return wall0 + time.perf_counter() - t0
@@ -291,7 +290,7 @@ def train_set(cfg: SetTrainConfig, out: str | Path, resume: bool = False, quiet:
         payload = set_payload(net, {"target": target.state_dict()})
         payload |= {"optimizer": opt.state_dict(), "counters": asdict(c)}
         payload |= {"rng": json.dumps(rng.bit_generator.state), "config": asdict(cfg)}
-        payload["decide_every"], payload["calm_stages"] = cfg.decide_every, cfg.calm_stages
+        payload |= _execution(cfg)
         save_checkpoint(out / "checkpoint.pt", payload)
 
     if cfg.init and not resume:  # round 0: the starting network's validation score
@@ -316,6 +315,15 @@ def train_set(cfg: SetTrainConfig, out: str | Path, resume: bool = False, quiet:
     log.close()
     c.wall_s = wall()
     return c
+
+
+def _execution(cfg: SetTrainConfig) -> dict[str, Any]:
+    """How the network's choices are flown: trained with, saved with, played with."""
+    return {
+        "decide_every": cfg.decide_every,
+        "calm_stages": cfg.calm_stages,
+        "home_waits": cfg.home_waits,
+    }
 
 
 def start_from(net: SetQNetwork, path: str | Path) -> None:
@@ -378,9 +386,7 @@ def _evaluate(cfg, net, c, log, out, wall) -> None:
     scores: dict[str, float] = {}
     for name in VALIDATION:
         world = scenario_config(name, cfg.reward)
-        policy = SetPolicy(
-            copy.deepcopy(net), decide_every=cfg.decide_every, calm_stages=cfg.calm_stages
-        )
+        policy = SetPolicy(copy.deepcopy(net), **_execution(cfg))
         recs = run_episodes(
             policy, world, cfg.eval_episodes, seed=cfg.eval_seed, num_envs=cfg.eval_episodes
         )
@@ -389,8 +395,7 @@ def _evaluate(cfg, net, c, log, out, wall) -> None:
     log.evaluation(c, scores, score, wall)
     if score > c.best_score:
         c.best_score, c.best_round = score, c.rounds_done
-        extra = {"counters": asdict(c), "decide_every": cfg.decide_every}
-        payload = set_payload(net, extra | {"calm_stages": cfg.calm_stages})
+        payload = set_payload(net, {"counters": asdict(c), **_execution(cfg)})
         save_checkpoint(out / "best.pt", payload)
 
 

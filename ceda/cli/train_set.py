@@ -37,6 +37,9 @@ def train_set_cmd(
     calm_stages: Annotated[
         bool, typer.Option(help="Staging and hold cells avoid wind cells.")
     ] = False,
+    home_waits: Annotated[
+        bool, typer.Option(help='"land" while patients are to come waits by the own zone.')
+    ] = False,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out.")] = False,
     quiet: Annotated[bool, typer.Option(help="No per-round line.")] = False,
 ) -> None:
@@ -72,6 +75,7 @@ def train_set_cmd(
                 eval_episodes=eval_episodes,
                 eval_every=eval_every,
                 calm_stages=calm_stages,
+                home_waits=home_waits,
             )
         c = train_set(cfg, out, resume=resume, quiet=quiet)
     except CedaError as exc:
