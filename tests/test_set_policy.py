@@ -237,6 +237,16 @@ def test_train_set_runs_logs_checkpoints_and_resumes(tmp_path):
             cfg.__class__(**{**cfg.__dict__, "rounds": 3}), tmp_path / "run", resume=True
         )
         assert c2.rounds_done == 3 and c2.updates > c.updates
+        # a fine-tuning run starts from best.pt, scores it at round 0 and keeps its digest
+        from ceda.experiments.definitions import file_digest
+
+        best = tmp_path / "run" / "best.pt"
+        fine = cfg.__class__(**{**cfg.__dict__, "rounds": 1, "init": str(best)})
+        train_set(fine, tmp_path / "fine")
+        init = json.loads((tmp_path / "fine" / "init.json").read_text())
+        assert init == {"init": str(best), "sha256_16": file_digest(best)}
+        evals = list(csv.DictReader((tmp_path / "fine" / "eval.csv").open()))
+        assert [int(r["round"]) for r in evals] == [0, 1]
     finally:
         st.VALIDATION = (*st.HARD_SCENARIOS, "baseline")
     with pytest.raises(CheckpointError, match="not a token-set"):

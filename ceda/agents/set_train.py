@@ -39,6 +39,7 @@ from ceda.agents.worlds import WorldDistribution, scenario_config
 from ceda.config import HARD_SCENARIOS, RewardConfig, write_text_atomic
 from ceda.env.core import VecDroneDeliveryEnv
 from ceda.errors import ConfigError
+from ceda.experiments.definitions import file_digest
 from ceda.experiments.evaluate import run_episodes
 from ceda.experiments.stats import summarize
 
@@ -263,10 +264,12 @@ def train_set(cfg: SetTrainConfig, out: str | Path, resume: bool = False, quiet:
         c = SetCounters(**ck["counters"])
         rng.bit_generator.state = json.loads(ck["rng"])
     else:
-        if cfg.init:
+        out.mkdir(parents=True, exist_ok=True)
+        if cfg.init:  # the path may later hold another network: keep what it held
             start_from(net, cfg.init)
             target.load_state_dict(net.state_dict())
-        out.mkdir(parents=True, exist_ok=True)
+            init = {"init": cfg.init, "sha256_16": file_digest(cfg.init)}
+            write_text_atomic(out / "init.json", json.dumps(init) + "\n")
         write_text_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1) + "\n")
     log = _Log(out, resume)
     t0, wall0 = time.perf_counter(), c.wall_s
