@@ -10,7 +10,7 @@ Reads the committed per-episode records (seeds 0–99): the planners' and the or
 ``benchmarks/set_policy_eval.py``.
 
     python benchmarks/triage_headroom.py --cache docs/results/set_eval_cache \
-        --policy best-a839e71261c2 --out docs/results/triage_headroom.json
+        --policy best-8529d0349a7f --out docs/results/triage_headroom.json
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", default="docs/results/suite_hard.json")
     ap.add_argument("--cache", default="docs/results/set_eval_cache")
-    ap.add_argument("--policy", default="best-a839e71261c2", help="cached policy name")
+    ap.add_argument("--policy", default="best-8529d0349a7f", help="cached policy name")
     ap.add_argument("--planners", default="smart_nnpw,smart_edf,vrp,pyvrp,oracle")
     ap.add_argument("--out", default="")
     a = ap.parse_args()

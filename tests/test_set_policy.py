@@ -333,6 +333,13 @@ def test_v3_worlds_add_overload_and_no_calm_worlds():
     # the only slow-spawn worlds are the paper's own (8 patients, t_max 250): no calm ones
     slow = [w for w in worlds if w.spawn_interval >= 60]
     assert slow and all(w.num_patients == 8 and w.t_max == 250 for w in slow)
+    for name, (_, fields) in HELD_OUT.items():  # the held-out grid stays unseen
+        hit = [
+            w
+            for w in worlds
+            if all(getattr(w, k) == v for k, v in fields.items() if k != "num_obstacles")
+        ]
+        assert not hit, name
 
 
 @settings(max_examples=60, deadline=None)
