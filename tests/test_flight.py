@@ -379,6 +379,51 @@ def test_cancellation_lands_both_before_it_propagates():
     assert sorted(e["drone"] for e in log.events if e["event"] == "vehicle_down") == [0, 1]
 
 
+class _SwallowingBackend(KinematicBackend):
+    """At tick 15 a Ctrl-C arrives while the coordinator awaits a call that catches the
+    CancelledError and returns, as grpc.aio's unary call task does: the cancel is lost."""
+
+    def __init__(self, *a, interrupted: list[bool], **k) -> None:
+        super().__init__(*a, **k)
+        self.interrupted, self.sleeps, self.task = interrupted, 0, None
+
+    async def sleep_until(self, t: float) -> None:
+        self.sleeps += 1
+        if self.sleeps == 15:
+            self.interrupted.append(True)  # what `ceda fly`'s SIGINT handler sets
+            self.task.cancel()
+        try:
+            await asyncio.sleep(0)
+        except asyncio.CancelledError:
+            pass
+        self.advance_to(t)
+
+
+@pytest.mark.parametrize("with_flag", [False, True])
+def test_a_ctrl_c_whose_cancel_is_swallowed_still_lands_through_the_flag(with_flag):
+    cfg = EnvConfig()
+    fc = FlightConfig(max_ticks=60)
+    flag: list[bool] = []
+    be = _SwallowingBackend(fc.grid, cfg.zones, interrupted=flag)
+    stop = (lambda: bool(flag)) if with_flag else None
+    co = Coordinator(be, make_policy("smart_edf"), cfg, parse_condition("nominal"), fc, stop=stop)
+
+    async def main() -> None:
+        be.task = asyncio.current_task()
+        await co.run_episode(0)
+
+    if not with_flag:  # the loss is real: the episode flies on to its cap
+        asyncio.run(main())
+        assert co.log is not None and co.log.aborted is None and co.log.ticks == 60
+        return
+    with pytest.raises(asyncio.CancelledError):
+        asyncio.run(main())
+    log = co.log
+    assert log is not None and log.aborted == "interrupted" and log.ticks < 20
+    assert log.land_acked == {0: True, 1: True}
+    assert all(v.on_ground and not v.armed for v in be.vehicles)
+
+
 def test_altitude_step_separates_the_vehicles_in_3d():
     log, _ = _fly(max_ticks=40, altitude_step_m=1.5)
     heights = log.arrays()["actual"][10:, :, 2]

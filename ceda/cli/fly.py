@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
+import signal
+import threading
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -306,20 +309,44 @@ def _fly(run: dict[str, Any], episodes: int, quiet: bool) -> dict[str, Any]:
         typer.echo(line)
 
     results: dict[str, Any] = {}
-    coro = report.fly_conditions(
-        run["backend"],
-        run["policy"],
-        env_cfg,
-        run["conds"],
-        run["flight"],
-        episodes,
-        run["seed"],
-        progress,
-        results,
-    )
+    interrupted = threading.Event()
+
+    async def main() -> None:
+        coro = report.fly_conditions(
+            run["backend"],
+            run["policy"],
+            env_cfg,
+            run["conds"],
+            run["flight"],
+            episodes,
+            run["seed"],
+            progress,
+            results,
+            stop=interrupted.is_set,
+        )
+        task, loop = asyncio.current_task(), asyncio.get_running_loop()
+        assert task is not None
+
+        def on_sigint() -> None:
+            if interrupted.is_set():  # a second Ctrl-C: stop now, as asyncio.run does
+                raise KeyboardInterrupt
+            interrupted.set()  # polled every tick: the landing does not hang on the cancel
+            task.cancel()
+
+        # where the platform has no loop signal handlers, asyncio.run's handler stays
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(signal.SIGINT, on_sigint)
+        try:
+            await coro
+        finally:
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.remove_signal_handler(signal.SIGINT)
+
     try:
-        asyncio.run(coro)
-    except KeyboardInterrupt:
+        asyncio.run(main())
+        if interrupted.is_set():  # the cancel was lost and the run still ended
+            raise KeyboardInterrupt
+    except (KeyboardInterrupt, asyncio.CancelledError):
         typer.secho(_interrupted(results, env_cfg.num_drones), fg=typer.colors.RED, err=True)
         raise typer.Exit(130) from None
     except CedaError as exc:  # a flight that could not start (no vehicle, ...)

@@ -454,7 +454,11 @@ class Coordinator:
         condition: Condition | None = None,
         config: FlightConfig | None = None,
         on_tick: Callable[[int, EpisodeLog], None] | None = None,
+        stop: Callable[[], bool] | None = None,
     ) -> None:
+        """``stop``: polled every tick; once it says so the episode ends as a Ctrl-C does
+        (every vehicle lands), even where a library swallowed the task's cancellation."""
+        self.stop = stop
         self.backend = backend
         self.policy = policy
         self.condition = condition or Condition("nominal")
@@ -746,6 +750,10 @@ class Coordinator:
             cfg.pacing == "fixed" and cfg.fixed_start == "flying" and loop.pacer is not None
         )
         while True:
+            if self.stop is not None and self.stop():
+                # the cancellation of a Ctrl-C can be lost inside a library (grpc.aio's
+                # call task catches CancelledError); the flag is not
+                raise asyncio.CancelledError("interrupted")
             # ---- end of the previous tick: where the vehicles are
             tels = [self._tel(i) for i in range(self.n)]
             for i in self._flying():

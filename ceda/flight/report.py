@@ -61,8 +61,10 @@ async def fly_conditions(
     seed: int = 0,
     on_episode: Callable[[Condition, int, EpisodeLog], None] | None = None,
     results: dict[str, list[EpisodeLog]] | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> dict[str, list[EpisodeLog]]:
-    """Fly ``episodes`` episodes (seeds ``seed + i``) of every condition.
+    """Fly ``episodes`` episodes (seeds ``seed + i``) of every condition (``stop``: see
+    :class:`~ceda.flight.coordinator.Coordinator`).
 
     The backend is connected once and closed at the end. An aborted episode (a failsafe)
     ends the run: the vehicles were commanded down wherever they were. ``results`` (filled
@@ -73,7 +75,7 @@ async def fly_conditions(
     try:
         await backend.connect()  # inside: a half-made connection is closed too
         for cond in conditions:
-            coord = Coordinator(backend, policy, env_config, cond, flight)
+            coord = Coordinator(backend, policy, env_config, cond, flight, stop=stop)
             logs: list[EpisodeLog] = []
             results[cond.name] = logs
             for i in range(episodes):
