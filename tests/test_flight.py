@@ -4,6 +4,7 @@ backend, coordinator failsafes and the `ceda fly` command."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 
@@ -392,10 +393,8 @@ class _SwallowingBackend(KinematicBackend):
         if self.sleeps == 15:
             self.interrupted.append(True)  # what `ceda fly`'s SIGINT handler sets
             self.task.cancel()
-        try:
+        with contextlib.suppress(asyncio.CancelledError):  # the call "returns"
             await asyncio.sleep(0)
-        except asyncio.CancelledError:
-            pass
         self.advance_to(t)
 
 
