@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from ceda.config import SCENARIOS, EnvConfig, from_dict, write_text_atomic
-from ceda.env.core import VecDroneDeliveryEnv
 from ceda.env.types import PatientStatus
+from ceda.experiments.evaluate import rollout
 
 KINDS = ("serve", "hold", "stage", "land or home")
 
@@ -35,28 +36,21 @@ def choice_steps(policy_name: str, scenario: str, episodes: int, seed: int) -> d
     policy = resolve_policy(policy_name, cfg, "centralized", ())
     if not isinstance(policy, SetPolicy):
         raise SystemExit(f"--policy {policy_name!r} is not a token-set CEDA network")
-    seeds = [seed + i for i in range(episodes)]
-    env = VecDroneDeliveryEnv(episodes, cfg, seed=seeds, autoreset=False)
-    policy.reset(env)
-    obs, r, m, k = env.observations, cfg.view_radius, cfg.num_patients, 5
-    done = np.zeros(episodes, bool)
+    r = cfg.view_radius
     steps = {name: np.zeros(3) for name in KINDS}  # all, with a patient active, in wind
     w = np.arange(episodes)[:, None]
-    while not done.all():
-        act = policy.act(obs, env)
-        choice = policy.choice.copy()
-        res = env.step(act)
-        obs, s = res.obs, env.state
+    for env, _, done in rollout(policy, cfg, episodes, seed):
+        s, space, choice = env.state, policy.space, policy.choice  # the choice just flown
+        assert space is not None
         airborne = ~done[:, None] & ~s.landed
-        active = np.repeat(
-            (s.status == int(PatientStatus.ACTIVE)).any(1)[:, None], s.pos.shape[1], 1
-        )
+        active = (s.status == int(PatientStatus.ACTIVE)).any(1)[:, None] & airborne
         wind = s.wind[w, s.pos[..., 1] + r, s.pos[..., 0] + r]
-        kind = np.select([choice < m, choice == m, choice < m + k + 1], [0, 1, 2], 3)
+        kind = np.select(
+            [choice < space.m, choice == space.hold, choice < space.land], [0, 1, 2], 3
+        )
         for i, name in enumerate(KINDS):
             sel = airborne & (kind == i)
             steps[name] += [sel.sum(), (sel & active).sum(), (sel & wind).sum()]
-        done |= res.info["episode_done"]
     return {
         name: {
             "drone_steps": float(v[0] / episodes),
@@ -79,11 +73,7 @@ def main() -> None:
     for name, v in rows.items():
         print(f"{name:13s} " + " ".join(f"{k} {x:7.1f}" for k, x in v.items()))
     if a.out:
-        cmd = (
-            f"python benchmarks/choice_steps.py --policy {a.policy} --scenario {a.scenario} "
-            f"--episodes {a.episodes} --seed {a.seed} --out {a.out}"
-        )
-        payload = {"command": cmd, "per_episode": rows}
+        payload = {"command": "python " + " ".join(sys.argv), "per_episode": rows}
         write_text_atomic(Path(a.out), json.dumps(payload, indent=1) + "\n")
 
 

@@ -14,14 +14,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ceda.config import SCENARIOS, EnvConfig, from_dict, write_text_atomic
-from ceda.env.core import VecDroneDeliveryEnv
 from ceda.env.types import PatientStatus
+from ceda.experiments.evaluate import rollout
 
 LAST_SPAWN = 720  # n_init 2, then one every 120 steps: the 8th patient spawns at 720
 
@@ -34,20 +35,14 @@ def endgame(policy_name: str, episodes: int, seed: int) -> dict[str, Any]:
     torch.set_num_threads(1)
     cfg = from_dict(EnvConfig, SCENARIOS["sparse_patients"])
     policy = resolve_policy(policy_name, cfg, "centralized", ())
-    seeds = [seed + i for i in range(episodes)]
-    env = VecDroneDeliveryEnv(episodes, cfg, seed=seeds, autoreset=False)
-    policy.reset(env)
-    obs, zones = env.observations, np.asarray(env.zones)
-    done = np.zeros(episodes, bool)
+    zones = np.asarray(cfg.zones)
     dist = np.full(episodes, np.nan)
     battery = np.full(episodes, np.nan)
-    while not done.all():
-        res = env.step(policy.act(obs, env))
-        obs, s = res.obs, env.state
+    for env, _, done in rollout(policy, cfg, episodes, seed):
+        s = env.state
         at = (s.t == LAST_SPAWN) & ~done
         dist[at] = np.abs(s.pos[at] - zones[None]).sum(-1).mean(-1)
         battery[at] = s.battery[at].mean(-1)
-        done |= res.info["episode_done"]
     missed = (env.state.status == int(PatientStatus.ACTIVE)) | (
         env.state.status == int(PatientStatus.EXPIRED)
     )
@@ -70,11 +65,7 @@ def main() -> None:
     for p, r in rows.items():
         print(p, " ".join(f"{k} {v:.3f}" for k, v in r.items()))
     if a.out:
-        cmd = (
-            f"python benchmarks/sparse_endgame.py --policies {a.policies} "
-            f"--episodes {a.episodes} --seed {a.seed} --out {a.out}"
-        )
-        payload = {"command": cmd, "rows": rows}
+        payload = {"command": "python " + " ".join(sys.argv), "rows": rows}
         write_text_atomic(Path(a.out), json.dumps(payload, indent=1) + "\n")
 
 

@@ -97,7 +97,8 @@ class PositionActions:
         self.stages = np.zeros((0, 0), np.int64)  # [B, K] flat staging cells
         self._stage_of: dict[int, np.ndarray] = {}  # per map (id of its GridGraph)
         self._calm_table = np.zeros((0, 0), np.int64)  # [B, H·W] (calm: nearest calm cell)
-        self._calm_epoch = np.zeros(0, np.int64)  # [B] hazard epoch the table is of
+        self._calm_of_centres = np.zeros((0, 0, 2), np.int64)  # [B, Zw, 2] it was made for
+        self._calm_stale = np.zeros(0, bool)  # [B] reset since (a new map, maybe no zones)
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         b, n = env.num_envs, env.num_drones
@@ -110,17 +111,22 @@ class PositionActions:
         w = np.asarray(worlds, np.int64).reshape(-1)
         self.follower.forget(w)  # a reset world may have a new map
         self.returning[w] = False
-        if self._calm_epoch.shape[0] == b:
-            self._calm_epoch[w] = -1
+        if len(self._calm_stale) == b:  # a reset world may have a new map
+            self._calm_stale[w] = True
         for e in w.tolist():
             self.stages[e] = self._stages(env, e)
         self.anchor[w] = self._here(env)[w]
 
+    @staticmethod
+    def _grid(env: VecDroneDeliveryEnv, padded: np.ndarray, e: int) -> np.ndarray:
+        """``bool[H, W]``: world ``e``'s map layer ``padded`` without its padding."""
+        r, h, w = env.cfg.view_radius, env.cfg.height, env.cfg.width
+        return padded[e, r : r + h, r : r + w]
+
     def _calm(self, env: VecDroneDeliveryEnv, e: int) -> np.ndarray:
         """``bool[H, W]``: world ``e``'s free cells outside every wind zone."""
-        r, h, w = env.cfg.view_radius, env.cfg.height, env.cfg.width
         s = env.state
-        return ~s.obstacles[e, r : r + h, r : r + w] & ~s.wind[e, r : r + h, r : r + w]
+        return ~self._grid(env, s.obstacles, e) & ~self._grid(env, s.wind, e)
 
     def _stages(self, env: VecDroneDeliveryEnv, e: int) -> np.ndarray:
         graph = env.graphs[e]
@@ -128,8 +134,7 @@ class PositionActions:
         if cells is None:
             if len(self._stage_of) > 64:
                 self._stage_of.clear()
-            r = env.cfg.view_radius
-            free = ~env.state.obstacles[e, r : r + env.cfg.height, r : r + env.cfg.width]
+            free = ~self._grid(env, env.state.obstacles, e)
             cells = self._stage_of[id(graph)] = staging_cells(free, self.points)
         return cells
 
@@ -145,16 +150,19 @@ class PositionActions:
         self.follower.sync(env)
 
     def _calm_of(self, env: VecDroneDeliveryEnv) -> np.ndarray:
-        """``int64[B, H·W]`` nearest calm cells, redone where the hazards were refreshed
-        since the last look (or the world was reset)."""
-        b, t = env.num_envs, env.state.t
-        epoch = t // env.cfg.hazard_refresh
-        if self._calm_table.shape[0] != b:
-            self._calm_table = np.zeros((b, env.cfg.height * env.cfg.width), np.int64)
-            self._calm_epoch = np.full(b, -1, np.int64)
-        for e in np.flatnonzero(epoch != self._calm_epoch).tolist():
+        """``int64[B, H·W]`` nearest calm cells, redone where the world moved its wind
+        zones since the last look (or the world was reset)."""
+        centres, cells = env.state.wind_centres, env.cfg.height * env.cfg.width
+        if self._calm_table.shape != (env.num_envs, cells) or (
+            self._calm_of_centres.shape != centres.shape
+        ):
+            self._calm_table = np.zeros((env.num_envs, cells), np.int64)
+            self._calm_stale = np.ones(env.num_envs, bool)
+        else:
+            self._calm_stale |= (centres != self._calm_of_centres).any(axis=(1, 2))
+        for e in np.flatnonzero(self._calm_stale).tolist():
             self._calm_table[e] = nearest_calm(self._calm(env, e))
-        self._calm_epoch = epoch.copy()
+        self._calm_of_centres, self._calm_stale[:] = centres.copy(), False
         return self._calm_table
 
     @staticmethod

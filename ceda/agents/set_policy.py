@@ -97,12 +97,7 @@ class SetPolicy:
         ablate: Sequence[str] = (),
     ) -> SetPolicy:
         data = load_checkpoint(path)
-        if data.get("kind") != "set":
-            raise CheckpointError(
-                f"checkpoint {str(path)!r} is not a token-set CEDA network (kind "
-                f"{data.get('kind', 'q-network')!r}); load it with --policy PATH as a ceda one"
-            )
-        net = SetQNetwork(int(data["d"]), int(data["heads"]), bool(data.get("mix", True)))
+        net = SetQNetwork(**set_sizes(data, path))
         try:
             net.load_state_dict(data["model"])
         except RuntimeError as exc:
@@ -212,6 +207,16 @@ class SetPolicy:
     def act(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
         choice, decided, _, _ = self.decide(env)
         return self.execute(choice, decided, env)
+
+
+def set_sizes(data: dict[str, Any], path: str | Path) -> dict[str, Any]:
+    """The ``SetQNetwork`` sizes a loaded token-set checkpoint holds (else the reason)."""
+    if data.get("kind") != "set":
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} is not a token-set CEDA network (kind "
+            f"{data.get('kind', 'q-network')!r}); load it with --policy PATH as a ceda one"
+        )
+    return {"d": int(data["d"]), "heads": int(data["heads"]), "mix": bool(data.get("mix", True))}
 
 
 def set_payload(net: SetQNetwork, extra: dict[str, Any]) -> dict[str, Any]:

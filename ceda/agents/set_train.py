@@ -33,7 +33,7 @@ from ceda.agents.checkpoint import (
     save_checkpoint,
 )
 from ceda.agents.set_network import SetQNetwork
-from ceda.agents.set_policy import SetPolicy, set_payload
+from ceda.agents.set_policy import SetPolicy, set_payload, set_sizes
 from ceda.agents.tokens import F_ME, F_PARTNER, F_PATIENT, F_STAGE, Tokens
 from ceda.agents.worlds import WorldDistribution, scenario_config
 from ceda.config import HARD_SCENARIOS, RewardConfig, write_text_atomic
@@ -332,10 +332,7 @@ def _execution(cfg: SetTrainConfig) -> dict[str, Any]:
 def start_from(net: SetQNetwork, path: str | Path) -> None:
     """Load the weights of token-set checkpoint ``path`` into ``net`` (same sizes)."""
     data = load_checkpoint(path)
-    if data.get("kind") != "set":
-        raise CheckpointError(f"--init {str(path)!r} is not a token-set CEDA network")
-    found = {"d": int(data["d"]), "heads": int(data["heads"]), "mix": bool(data.get("mix", True))}
-    diff = differences({"d": net.d, "heads": net.heads, "mix": net.mix}, found)
+    diff = differences({"d": net.d, "heads": net.heads, "mix": net.mix}, set_sizes(data, path))
     if diff:
         raise CheckpointError(f"--init {str(path)!r} does not fit this run: " + "; ".join(diff))
     net.load_state_dict(data["model"])

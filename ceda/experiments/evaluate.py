@@ -6,7 +6,7 @@ whatever the number of parallel worlds, so every policy meets the same episodes.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -55,3 +55,21 @@ def run_episodes(
             obs = env.reset_worlds(restart_worlds, restart_seeds)
             policy.reset(env, np.asarray(restart_worlds))
     return [records[i] for i in range(episodes)]
+
+
+def rollout(
+    policy: Policy, config: EnvConfig, episodes: int, seed: int = 0
+) -> Iterator[tuple[VecDroneDeliveryEnv, Any, np.ndarray]]:
+    """Episodes ``seed + i`` played side by side to their ends, for probes that read the
+    world every step: yields ``(env, step result, bool[B] episodes already over)`` after
+    each step (a world whose episode is over keeps its last state)."""
+    env = VecDroneDeliveryEnv(
+        episodes, config, seed=[seed + i for i in range(episodes)], autoreset=False
+    )
+    policy.reset(env)
+    obs, done = env.observations, np.zeros(episodes, bool)
+    while not done.all():
+        res = env.step(policy.act(obs, env))
+        obs = res.obs
+        yield env, res, done.copy()
+        done |= res.info["episode_done"]
