@@ -179,7 +179,8 @@ def test_evaluate_suite_writes_one_json_and_resumes_from_its_cache(tmp_path):
     assert "oracle − best online" in result.output
     doc = json.loads((tmp_path / "s.json").read_text())
     assert doc["format"] == "ceda-suite" and doc["scenarios"] == ["golden_hour", "surge"]
-    assert doc["jobs"] == {"computed": 6, "cached": 0}
+    assert doc["jobs"] == {"computed": 6, "reused": 0, "stale": {}}
+    assert "jobs: computed 6, reused 0" in result.output
     for s in doc["scenarios"]:
         assert doc["configs"][s]["horizon"] == 40
         assert len(doc["results"][s]["oracle"]["episodes"]) == 2
@@ -188,7 +189,8 @@ def test_evaluate_suite_writes_one_json_and_resumes_from_its_cache(tmp_path):
     again = runner.invoke(app, _suite_args(tmp_path))
     assert again.exit_code == 0, again.output
     redo = json.loads((tmp_path / "s.json").read_text())
-    assert redo["jobs"] == {"computed": 0, "cached": 6}
+    assert redo["jobs"] == {"computed": 0, "reused": 6, "stale": {}}
+    assert "jobs: computed 0, reused 6" in again.output
     assert redo["results"] == doc["results"]
 
 

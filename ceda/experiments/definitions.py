@@ -3,8 +3,10 @@
 A job is one (experiment, scenario, policy, seed range) and a plain-data spec that
 :func:`ceda.experiments.jobs.execute` runs. Its cache file is named by the first four
 (``jobs/<experiment>/<scenario>__<policy>__s<first>-<last>.json``), and the spec's digest
-is stored inside: a cached file whose digest differs (another config, another
-checkpoint) is recomputed, so a cache is never silently stale.
+(:func:`spec_digest`) is stored inside. The spec holds what makes the result: the
+resolved config, the seeds, the checkpoint's sha256 and the code that runs
+(:func:`ceda.experiments.identity.code_identity`), so a cached file made from another
+config, checkpoint, policy or planner source is recomputed, never silently reused.
 
 Episode ``i`` of a job range starting at seed ``S`` uses seed ``S + i`` (as
 ``ceda evaluate``), so every policy and every experiment meets the same episodes, and
@@ -62,7 +64,7 @@ class PolicyRef:
     spec: str
     execution: str = "centralized"
     ablate: tuple[str, ...] = ()
-    digest: str | None = None  # sha256 of a checkpoint file (part of the cache key)
+    digest: str | None = None  # a checkpoint file's sha256 (part of the cache key)
     learned: bool = False
 
 
@@ -119,16 +121,58 @@ class Job:
 
 
 def spec_digest(spec: dict[str, Any]) -> str:
+    """The cache key of a job spec. An episodes job's checkpoint counts by its sha256
+    (``policy_digest``), not by where the file lies: its records do not name the policy,
+    so the same bytes under another path (another checkout) reuse the result."""
+    if spec.get("kind") == "episodes" and spec.get("policy_digest"):
+        spec = {k: v for k, v in spec.items() if k != "policy"}
     text = json.dumps(spec, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def file_digest(path: str | Path) -> str:
+def sha256_file(path: str | Path) -> str:
     h = hashlib.sha256()
     with Path(path).open("rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
-    return h.hexdigest()[:16]
+    return h.hexdigest()
+
+
+def file_digest(path: str | Path) -> str:
+    """A short sha256 prefix of a file, for names (cache keys use :func:`sha256_file`)."""
+    return sha256_file(path)[:16]
+
+
+def checkpoint_ref(label: str, slug: str, spec: str, **kw: Any) -> PolicyRef:
+    """A ref to ``spec`` (a registered name or a checkpoint) carrying a checkpoint's
+    sha256: the file is hashed now, once per plan, so a rewritten file is a new key."""
+    from ceda.policies.resolve import SHIPPED, is_checkpoint, shipped_checkpoint
+
+    digest = None
+    if is_checkpoint(spec):
+        digest = sha256_file(shipped_checkpoint(spec) if spec in SHIPPED else spec)
+    return PolicyRef(label, slug, spec, digest=digest, learned=digest is not None, **kw)
+
+
+def episodes_spec(cfg: EnvConfig, ref: PolicyRef, first: int, stop: int, num_envs: int) -> dict:
+    """The spec of episodes ``first .. stop - 1`` of ``ref`` on ``cfg`` (see
+    :func:`ceda.experiments.jobs.episodes_job`), with the code that makes them."""
+    from ceda.experiments.identity import code_identity
+
+    return {
+        "kind": "episodes",
+        "env": cfg.to_dict(),
+        "policy": ref.spec,
+        "policy_digest": ref.digest,
+        "execution": ref.execution,
+        "ablate": list(ref.ablate),
+        "episodes": stop - first,
+        "seed": first,
+        # part of the spec (so of the cache key): a fixed batch gives the network the
+        # same batch shapes whatever the backend
+        "num_envs": num_envs,
+        "code": code_identity(ref.spec, "episodes"),
+    }
 
 
 @dataclass
@@ -198,23 +242,11 @@ def seed_ranges(seed: int, episodes: int, chunk: int) -> list[tuple[int, int]]:
 def episode_jobs(
     experiment: str, scenario: str, cfg: EnvConfig, ref: PolicyRef, opts: Options
 ) -> list[Job]:
-    jobs = []
-    for first, stop in seed_ranges(opts.seed, opts.episodes_per_job, opts.chunk_size):
-        spec = {
-            "kind": "episodes",
-            "env": cfg.to_dict(),
-            "policy": ref.spec,
-            "policy_digest": ref.digest,
-            "execution": ref.execution,
-            "ablate": list(ref.ablate),
-            "episodes": stop - first,
-            "seed": first,
-            # part of the spec (so of the cache key): a fixed batch gives the network the
-            # same batch shapes whatever the backend
-            "num_envs": opts.num_envs,
-        }
-        jobs.append(Job(experiment, scenario, ref, (first, stop), spec))
-    return jobs
+    ranges = seed_ranges(opts.seed, opts.episodes_per_job, opts.chunk_size)
+    return [
+        Job(experiment, scenario, ref, (a, b), episodes_spec(cfg, ref, a, b, opts.num_envs))
+        for a, b in ranges
+    ]
 
 
 # --------------------------------------------------------------------------- policies
@@ -231,9 +263,9 @@ def resolve_learned(opts: Options, notes: list[str]) -> Learned | None:
         path = Path(opts.policy)
         if opts.policy in SHIPPED:
             path = shipped_checkpoint(opts.policy)
-            spec, source, digest = str(path), "--policy", file_digest(path)
+            spec, source, digest = str(path), "--policy", sha256_file(path)
         elif path.is_file():
-            spec, source, digest = str(path.resolve()), "--policy", file_digest(path)
+            spec, source, digest = str(path.resolve()), "--policy", sha256_file(path)
         elif opts.policy in available():
             spec, source, digest = opts.policy, "--policy", None
         else:
@@ -243,7 +275,7 @@ def resolve_learned(opts: Options, notes: list[str]) -> Learned | None:
         resolve_policy(spec, cfg)  # fits this world? (N, M, view) -> CheckpointError
     elif opts.run is not None and (opts.run / "best.pt").is_file():
         path = opts.run / "best.pt"
-        spec, source, digest = str(path.resolve()), "--run", file_digest(path)
+        spec, source, digest = str(path.resolve()), "--run", sha256_file(path)
         resolve_policy(spec, cfg)
     else:
         try:
@@ -257,7 +289,7 @@ def resolve_learned(opts: Options, notes: list[str]) -> Learned | None:
                 "trajectory figure and the pairwise tests."
             )
             return None
-        spec, source, digest = str(path), "shipped", file_digest(path)
+        spec, source, digest = str(path), "shipped", sha256_file(path)
     modes = ["centralized"]
     try:
         resolve_policy(spec, cfg, "decentralized")
@@ -304,13 +336,7 @@ def resolve_fleet(opts: Options, learned: Learned | None) -> dict[int, PolicyRef
         if not path.is_file():
             raise CedaError(f"--fleet-policy {n}={spec!r}: no such checkpoint file")
         resolve_policy(str(path.resolve()), base.replace(num_drones=n))
-        out[n] = PolicyRef(
-            "CEDA (centralized)",
-            "ceda-centralized",
-            str(path.resolve()),
-            digest=file_digest(path),
-            learned=True,
-        )
+        out[n] = checkpoint_ref("CEDA (centralized)", "ceda-centralized", str(path.resolve()))
     return out
 
 
@@ -381,6 +407,8 @@ def fleet_jobs(opts: Options, fleet_learned: dict[int, PolicyRef]) -> list[Job]:
 
 def trajectory_job(opts: Options, primary: PolicyRef, seed: int, rule: str = "") -> Job:
     """(e) one recorded episode of the primary policy on the reference scenario."""
+    from ceda.experiments.identity import code_identity
+
     cfg = scenario_config(REFERENCE_SCENARIO, opts.overrides)
     spec = {
         "kind": "trace",
@@ -390,6 +418,7 @@ def trajectory_job(opts: Options, primary: PolicyRef, seed: int, rule: str = "")
         "seed": seed,
         "scenario": REFERENCE_SCENARIO,
         "rule": rule,  # how the episode was chosen (the figure's caption)
+        "code": code_identity(primary.spec, "trace"),
     }
     return Job("trajectory", REFERENCE_SCENARIO, primary, (seed, seed + 1), spec)
 

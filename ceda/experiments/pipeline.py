@@ -2,18 +2,21 @@
 
 The pipeline imports the report (``ceda.experiments.report``), never the other way round.
 
-Each finished job is written at once (atomically) to ``DIR/jobs/<key>.json`` with the
-digest of its spec; a rerun loads every file whose digest still matches and computes the
-rest, so an interrupted ``ceda reproduce`` resumes where it stopped. Jobs with identical
-specs (the baseline scenario at p_fail 0.3 is also a stress-grid cell) are computed once.
+Each finished job is written at once (atomically) to ``DIR/jobs/<key>.json`` with its
+spec and the spec's digest; a rerun loads every file whose digest still matches and
+computes the rest, so an interrupted ``ceda reproduce`` resumes where it stopped. The
+spec holds the code identity of the policy (:mod:`ceda.experiments.identity`): a file
+made by other code is stale, recomputed, and the run log says why
+(:attr:`RunLog.stale`). Jobs with identical specs (the baseline scenario at p_fail 0.3 is
+also a stress-grid cell) are computed once.
 """
 
 from __future__ import annotations
 
 import json
 import time
-from collections import defaultdict
-from collections.abc import Callable, Sequence
+from collections import Counter, defaultdict
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,11 +32,12 @@ from ceda.experiments.definitions import (
     choose_episode,
     trajectory_job,
 )
+from ceda.experiments.identity import why_stale
 from ceda.experiments.jobs import plain
 from ceda.experiments.report import records_of, write_report
 
 JOB_FORMAT = "ceda-reproduce-job"
-JOB_VERSION = 1
+JOB_VERSION = 2  # 2: the spec holds the code identity
 
 # (job, "cached" | "computed" | "failed") after each job
 OnJob = Callable[[Job, str], None]
@@ -52,6 +56,8 @@ class RunLog:
     computed: list[str] = field(default_factory=list)
     cached: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
+    # computed jobs whose cached file was made from another spec: key -> why
+    stale: dict[str, str] = field(default_factory=dict)
     wall_s: float = 0.0
     job_wall_s: float = 0.0  # summed over computed jobs (CPU-side cost)
 
@@ -59,27 +65,62 @@ class RunLog:
         return {
             "computed": self.computed,
             "cached": self.cached,
+            "stale": self.stale,
             "failed": self.failed,
             "wall_s": self.wall_s,
             "job_wall_s": self.job_wall_s,
         }
+
+    def counts(self) -> dict[str, Any]:
+        """What a run's document records of its jobs."""
+        return {"computed": len(self.computed), "reused": len(self.cached), "stale": self.stale}
+
+    def summary(self) -> str:
+        return jobs_summary(len(self.computed), len(self.cached), self.stale, len(self.failed))
+
+
+def jobs_summary(computed: int, reused: int, stale: Mapping[str, str], failed: int = 0) -> str:
+    """One line: ``computed N, reused M`` and why the stale files were recomputed."""
+    text = f"computed {computed}, reused {reused}"
+    if stale:
+        why = Counter(stale.values()).most_common()
+        shown = "; ".join(f"{reason} ×{n}" for reason, n in why[:3])
+        more = f"; {len(why) - 3} other reasons" if len(why) > 3 else ""
+        text += f" ({len(stale)} of the computed were stale: {shown}{more})"
+    if failed:
+        text += f", failed {failed}"
+    return text
 
 
 def job_path(cache: Path, job: Job) -> Path:
     return cache / f"{job.key}.json"
 
 
-def load_cached(path: Path, digest: str) -> dict[str, Any] | None:
-    """The cached result, or ``None`` if missing, torn, or made from another spec."""
+def read_job(path: Path) -> dict[str, Any] | None:
+    """A cache file's payload, or ``None`` if missing, torn or not a job file."""
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    if not isinstance(data, dict) or data.get("format") != JOB_FORMAT:
-        return None
-    if data.get("digest") != digest or "result" not in data:
+    return data if isinstance(data, dict) and data.get("format") == JOB_FORMAT else None
+
+
+def load_cached(path: Path, digest: str) -> dict[str, Any] | None:
+    """The cached result, or ``None`` if missing, torn, or made from another spec."""
+    data = read_job(path)
+    if data is None or data.get("digest") != digest or "result" not in data:
         return None
     return data["result"]
+
+
+def stale_reason(path: Path, job: Job) -> str | None:
+    """Why the file at ``path`` does not answer for ``job``; ``None`` when there is none."""
+    if not path.exists():
+        return None
+    data = read_job(path)
+    if data is None:
+        return "unreadable"
+    return why_stale(data.get("spec") or {}, job.spec)
 
 
 def save_result(path: Path, job: Job, result: dict[str, Any]) -> None:
@@ -115,6 +156,7 @@ def run_jobs(
     """
     results: dict[str, dict[str, Any]] = {}
     by_digest: dict[str, list[Job]] = defaultdict(list)
+    stale: dict[str, str] = {}
     for job in jobs:
         hit = None if fresh else load_cached(job_path(cache, job), job.digest)
         if hit is not None:
@@ -123,6 +165,9 @@ def run_jobs(
             if on_job:
                 on_job(job, "cached")
         else:
+            reason = None if fresh else stale_reason(job_path(cache, job), job)
+            if reason is not None:
+                stale[job.key] = reason
             by_digest[job.digest].append(job)
     # identical specs across experiments: a cached twin answers for the others
     for digest, group in list(by_digest.items()):
@@ -156,6 +201,8 @@ def run_jobs(
                 save_result(job_path(cache, job), job, outcome.result)
                 results[job.key] = plain(outcome.result)
                 log.computed.append(job.key)
+                if job.key in stale:
+                    log.stale[job.key] = stale[job.key]
                 if on_job:
                     on_job(job, "computed")
             if stop_after is not None and len(log.computed) >= stop_after:

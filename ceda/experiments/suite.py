@@ -5,8 +5,9 @@ SPEC §7; ``hard``, the worlds of docs/benchmark.md). The run is cut into jobs o
 (scenario, policy, seed range), the same jobs ``ceda reproduce`` runs
 (:func:`ceda.experiments.jobs.execute`), cached one file each under ``CACHE/suite-NAME/``
 with the digest of their spec: an interrupted run resumes where it stopped, and a cached
-file made from another config or checkpoint is recomputed. Episode ``i`` uses seed
-``seed + i`` in every scenario and for every policy.
+file made from another config, checkpoint or policy code is recomputed (the document's
+``jobs`` says how many were computed and reused, and why a stale one was recomputed).
+Episode ``i`` uses seed ``seed + i`` in every scenario and for every policy.
 
 The result is one JSON document (:data:`SUITE_FORMAT`) holding each scenario's config,
 each (scenario, policy)'s SPEC §5 summary and records, and the calibration of the suite:
@@ -26,9 +27,9 @@ from ceda.config import SUITES, EnvConfig, apply_overrides, write_text_atomic
 from ceda.errors import CedaError
 from ceda.experiments.definitions import (
     Job,
-    PolicyRef,
     calibration,
-    file_digest,
+    checkpoint_ref,
+    episodes_spec,
     seed_ranges,
 )
 from ceda.experiments.stats import summarize
@@ -94,30 +95,14 @@ class SuiteRun:
                     ) from None
 
     def jobs(self) -> list[Job]:
-        from ceda.policies.resolve import SHIPPED, is_checkpoint, shipped_checkpoint
-
         out = []
         for scenario in self.scenarios:
-            env = self.config(scenario).to_dict()
+            cfg = self.config(scenario)
             for name in self.policies:
-                digest = None
-                if is_checkpoint(name):
-                    path = shipped_checkpoint(name) if name in SHIPPED else Path(name)
-                    digest = file_digest(path)
                 slug = Path(name).stem if name.endswith(".pt") else name
-                ref = PolicyRef(name, slug, name, digest=digest)
+                ref = checkpoint_ref(name, slug, name)
                 for first, stop in seed_ranges(self.seed, self.episodes, self.chunk):
-                    spec = {
-                        "kind": "episodes",
-                        "env": env,
-                        "policy": name,
-                        "policy_digest": digest,
-                        "execution": "centralized",
-                        "ablate": [],
-                        "episodes": stop - first,
-                        "seed": first,
-                        "num_envs": self.num_envs,
-                    }
+                    spec = episodes_spec(cfg, ref, first, stop, self.num_envs)
                     out.append(Job(f"suite-{self.suite}", scenario, ref, (first, stop), spec))
         return out
 
@@ -147,16 +132,16 @@ def run_suite(
     for job in sorted(jobs, key=lambda j: j.seeds):
         by_policy = records.setdefault(job.scenario, {})
         by_policy.setdefault(job.policy.label, []).extend(results[job.key]["records"])
-    return document(run, records, computed=len(log.computed), cached=len(log.cached))
+    return document(run, records, log.counts())
 
 
 def document(
     run: SuiteRun,
     records: dict[str, dict[str, list[dict[str, Any]]]],
-    computed: int = 0,
-    cached: int = 0,
+    jobs: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The suite JSON: configs, summaries, records and the calibration."""
+    """The suite JSON: configs, summaries, records, the calibration and ``jobs`` (how
+    many were computed and reused from the cache, and why stale ones were recomputed)."""
     results = {
         scenario: {
             name: {
@@ -180,7 +165,7 @@ def document(
         "overrides": list(run.overrides),
         "configs": {s: run.config(s).to_dict() for s in run.scenarios},
         "calibration": {s: calibration(results[s]) for s in run.scenarios},
-        "jobs": {"computed": computed, "cached": cached},
+        "jobs": jobs or {"computed": 0, "reused": 0, "stale": {}},
         "results": results,
     }
 
@@ -244,6 +229,7 @@ def evaluate_suite(
 
     from ceda.cli.tables import print_table
     from ceda.experiments.backends import make_backend
+    from ceda.experiments.pipeline import jobs_summary
 
     run.check()
     cache = cache if cache is not None else default_cache(json_out)
@@ -256,6 +242,9 @@ def evaluate_suite(
     finally:
         backend.close()
     print_table(rich_table(doc))
+    if not quiet:
+        where = f" (cache {cache})" if cache is not None else ""
+        print(f"jobs: {jobs_summary(**doc['jobs'])}{where}")
     if json_out is not None:
         write_document(json_out, doc)
     return doc

@@ -40,7 +40,7 @@ def section_setup(rep: Report, log: Any, backend: str, command: str) -> None:
         ("backend", backend),
         (
             "jobs",
-            f"{len(log.computed)} computed, {len(log.cached)} from the cache ({rep.out / 'jobs'})",
+            f"{log.summary()} (cache {rep.out / 'jobs'})",
         ),
         ("wall time (jobs)", f"{log.wall_s:.1f} s; job time summed {log.job_wall_s:.1f} s"),
         ("written", time.strftime("%Y-%m-%d %H:%M:%S") + f" on {platform.node() or 'host'}"),
