@@ -20,6 +20,8 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
+	# the float-sensitive tests again on torch's scalar and NumPy's baseline kernels
+	$(BIN)/python -m tests.kernel_paths
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

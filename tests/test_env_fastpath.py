@@ -27,6 +27,7 @@ from ceda.env.observation import ObservationBuilder, ObservationLayout
 from ceda.env.reward import MILESTONE_TERMS, STEP_TERMS, StepEvents
 from ceda.env.types import ACTION_DELTAS, Action, PatientStatus, WorldState
 from ceda.errors import CedaError
+from ceda.numerics import logistic
 from ceda.planning import GridGraph
 
 # ---------------------------------------------------------------------------- reference
@@ -486,7 +487,7 @@ class ReferenceEnv(VecDroneDeliveryEnv):
         s = self.state
         r = s.roster
         elapsed = (s.t[:, None] - r.spawn_step).astype(np.float64)
-        surv = 1.0 / (1.0 + np.exp(np.clip(r.decay_a * elapsed - r.decay_b, -700, 700)))
+        surv = logistic(r.decay_a * elapsed - r.decay_b)
         level = np.where(surv < r.theta_critical, 3, np.where(surv < r.theta_serious, 2, 1))
         s.survival = np.where(alive, surv, s.survival)
         s.weight = np.where(alive, np.maximum(s.weight, level), s.weight)

@@ -210,6 +210,10 @@ class Learner:
             c.updates += 1
             c.update_debt -= 1.0
 
+    def sync_target(self) -> None:
+        """The hard target copy (paper Algorithm 1: every K finished episodes)."""
+        self.target.load_state_dict(self.online.state_dict())
+
     def payload(self, optimizer: bool = True) -> dict[str, Any]:
         """The checkpoint; ``optimizer=False`` leaves out what only a resume needs."""
         p: dict[str, Any] = {
@@ -410,7 +414,7 @@ class RunBook:
         self.progress.advance(self.recent)
         last = c.episodes_done == cfg.episodes
         if c.episodes_done % cfg.target_update_episodes == 0:
-            learner.target.load_state_dict(learner.online.state_dict())
+            learner.sync_target()
             self.result.target_copies.append(c.episodes_done)
         if (cfg.eval_every and c.episodes_done % cfg.eval_every == 0) or last:
             self.evaluate()

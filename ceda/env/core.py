@@ -20,6 +20,7 @@ from ceda.env.observation import ObservationBuilder, ObservationLayout
 from ceda.env.reward import REWARD_TERMS, StepEvents, compute_reward
 from ceda.env.types import ACTION_DELTAS, NUM_ACTIONS, Action, PatientStatus, Roster, WorldState
 from ceda.errors import CedaError
+from ceda.numerics import logistic
 from ceda.planning import GridGraph
 
 Seed = int | Sequence[int] | None
@@ -597,10 +598,7 @@ class VecDroneDeliveryEnv:
         x = (s.t[:, None] - r.spawn_step).astype(np.float64)
         np.multiply(r.decay_a, x, out=x)
         np.subtract(x, r.decay_b, out=x)
-        np.clip(x, -700, 700, out=x)
-        np.exp(x, out=x)
-        np.add(x, 1.0, out=x)
-        surv = np.divide(1.0, x, out=x)
+        surv = logistic(x)  # np.exp's SIMD kernels round differently on AVX-512
         level = np.where(surv < r.theta_critical, 3, np.where(surv < r.theta_serious, 2, 1))
         s.survival = np.where(alive, surv, s.survival)
         s.weight = np.where(alive, np.maximum(s.weight, level), s.weight)
