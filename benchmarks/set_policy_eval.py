@@ -1,6 +1,8 @@
 """The token-set CEDA against the planners: issue 16's targets, measured (model card).
 
-Jobs, in this order (each cached in ``--cache`` as it finishes, so a stopped run resumes):
+Jobs, in this order (each cached in ``--cache`` as it finishes, so a stopped run resumes;
+a cache file counts only while its spec's digest matches: the resolved world, the seeds,
+the checkpoint's sha256 and the code that runs, ``ceda.experiments.identity``):
 
 1. ``hard``: every hard-suite scenario, centralized and decentralized execution;
 2. ``paper``: the paper's six scenarios, centralized;
@@ -21,7 +23,8 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import multiprocessing as mp
+import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,9 +39,11 @@ from ceda.config import (
     from_dict,
     write_text_atomic,
 )
+from ceda.experiments.definitions import Job, checkpoint_ref, episodes_spec
 from ceda.experiments.stats import mean_ci, summarize
 
 KEYS = ("eta", "delivered", "unserved_w3", "landed_all", "drone_collisions")
+NUM_ENVS = 25  # worlds per batch (part of the cache key)
 
 
 def world(scenario: str) -> EnvConfig:
@@ -46,18 +51,6 @@ def world(scenario: str) -> EnvConfig:
         base, fields = HELD_OUT[scenario]
         return from_dict(EnvConfig, {**SCENARIOS[base], **fields})
     return from_dict(EnvConfig, SCENARIOS[scenario])
-
-
-def run_job(job: dict[str, Any]) -> list[dict[str, Any]]:
-    import torch
-
-    from ceda.experiments.evaluate import run_episodes
-    from ceda.policies.resolve import resolve_policy
-
-    torch.set_num_threads(1)
-    cfg = world(job["scenario"])
-    policy = resolve_policy(job["policy"], cfg, job["execution"], tuple(job["ablate"]))
-    return run_episodes(policy, cfg, job["episodes"], seed=job["seed"], num_envs=25)
 
 
 @functools.cache
@@ -71,27 +64,36 @@ def policy_name(policy: str) -> str:
     return f"{Path(policy).stem}-{file_digest(policy)[:12]}"
 
 
-def key(job: dict[str, Any]) -> str:
-    abl = "+".join(job["ablate"]) or "none"
-    name = policy_name(job["policy"])
-    return f"{job['part']}__{job['scenario']}__{name}__{job['execution']}__{abl}"
+def result_key(
+    part: str, scenario: str, name: str, execution: str = "centralized", abl: str = "none"
+) -> str:
+    """A row of the result JSON (and the name of its cache file)."""
+    return f"{part}__{scenario}__{name}__{execution}__{abl}"
 
 
-def jobs(policy: str, planners: list[str], episodes: int, seed: int) -> list[dict[str, Any]]:
+class EvalJob(Job):
+    """A ``ceda reproduce`` job whose cache file keeps this script's flat name."""
+
+    @property
+    def key(self) -> str:
+        ref = self.policy
+        abl = "+".join(ref.ablate) or "none"
+        return result_key(self.experiment, self.scenario, ref.slug, ref.execution, abl)
+
+
+def jobs(policy: str, planners: list[str], episodes: int, seed: int) -> list[EvalJob]:
     out = []
 
-    def add(part, scenario, pol=policy, execution="centralized", ablate=()):
-        out.append(
-            dict(
-                part=part,
-                scenario=scenario,
-                policy=pol,
-                execution=execution,
-                ablate=list(ablate),
-                episodes=episodes,
-                seed=seed,
-            )
-        )
+    def add(
+        part: str,
+        scenario: str,
+        pol: str = policy,
+        execution: str = "centralized",
+        ablate: Sequence[str] = (),
+    ) -> None:
+        ref = checkpoint_ref(pol, policy_name(pol), pol, execution=execution, ablate=tuple(ablate))
+        spec = episodes_spec(world(scenario), ref, seed, seed + episodes, NUM_ENVS)
+        out.append(EvalJob(part, scenario, ref, (seed, seed + episodes), spec))
 
     for s in HARD_SCENARIOS:
         add("hard", s)
@@ -119,30 +121,34 @@ def best_online(suite: dict, scenario: str) -> tuple[str, list[dict]]:
     return name, online[name]["episodes"]
 
 
-def assemble(done: dict[str, list[dict]], todo: list[dict], planners: list[str]) -> dict:
-    hard = json.loads(Path("docs/results/suite_hard.json").read_text())
-    paper = json.loads(Path("docs/results/suite_paper.json").read_text())
+@functools.cache
+def committed_suite(name: str) -> dict:
+    return json.loads(Path(f"docs/results/suite_{name}.json").read_text())
+
+
+def assemble(done: dict[str, list[dict]], todo: list[EvalJob], planners: list[str]) -> dict:
     table: dict[str, Any] = {}
     for job in todo:
-        k = key(job)
+        k = job.key
         if k not in done:
             continue
         recs = done[k]
         row = {m: summarize(recs)[m] for m in KEYS}
+        part = job.experiment
         suite = (
-            hard
-            if job["part"] in ("hard", "ablation")
-            else paper
-            if job["part"] == "paper"
+            committed_suite("hard")
+            if part in ("hard", "ablation")
+            else committed_suite("paper")
+            if part == "paper"
             else None
         )
         if suite is not None and len(recs) == suite["episodes"]:
-            name, ref = best_online(suite, job["scenario"])
+            name, ref = best_online(suite, job.scenario)
             row["best_online"] = name
             row["best_online_eta"] = float(np.mean([r["eta"] for r in ref]))
             row["minus_best_online"] = paired(recs, ref)
-        if job["part"] == "held_out" and job["policy"] not in planners:
-            ref = {p: done.get(key({**job, "policy": p})) for p in planners}
+        if part == "held_out" and job.policy.spec not in planners:
+            ref = {p: done.get(result_key("held_out", job.scenario, p)) for p in planners}
             ref = {p: r for p, r in ref.items() if r is not None and len(r) == len(recs)}
             if ref:
                 name = max(ref, key=lambda p: np.mean([r["eta"] for r in ref[p]]))
@@ -162,7 +168,7 @@ def markdown(result: dict) -> str:
     name = result.get("name", Path(result["policy"]).stem)  # files before the digest: stem
 
     def get(part: str, s: str, ex: str = "centralized", abl: str = "none") -> dict | None:
-        return res.get(f"{part}__{s}__{name}__{ex}__{abl}")
+        return res.get(result_key(part, s, name, ex, abl))
 
     def ci(x: dict) -> str:
         return f"{x['mean']:.3f} ± {x['mean'] - x['ci95_low']:.3f}"
@@ -207,7 +213,7 @@ def markdown(result: dict) -> str:
         c = get("held_out", s)
         if c is None:
             continue
-        ps = [res.get(f"held_out__{s}__{p}__centralized__none") for p in result["planners"]]
+        ps = [res.get(result_key("held_out", s, p)) for p in result["planners"]]
         cells = " | ".join(f"{x['eta']['mean']:.3f}" if x else "—" for x in ps)
         what = f"{base}, " + ", ".join(f"{k} {v}" for k, v in fields.items())
         diff = ci(c["minus_best_online"]) if "minus_best_online" in c else "—"
@@ -233,13 +239,20 @@ def main() -> None:
         return
     planners = [p for p in a.planners.split(",") if p]
     parts = set(a.parts.split(","))
-    todo = [j for j in jobs(a.policy, planners, a.episodes, a.seed) if j["part"] in parts]
+    todo = [j for j in jobs(a.policy, planners, a.episodes, a.seed) if j.experiment in parts]
     if a.planners_only:
-        todo = [j for j in todo if j["policy"] != a.policy]
+        todo = [j for j in todo if j.policy.spec != a.policy]
+    run(a, planners, todo)
+
+
+def run(a: argparse.Namespace, planners: list[str], todo: list[EvalJob]) -> None:
+    """Run (or reuse from ``--cache``) every job; rewrite ``--out`` after each new one."""
+    from ceda.experiments.backends import make_backend
+    from ceda.experiments.pipeline import RunLog, job_path, load_cached, run_jobs
+
     cache = Path(a.cache)
-    cache.mkdir(parents=True, exist_ok=True)
-    done = {p.stem: json.loads(p.read_text()) for p in cache.glob("*.json")}
-    left = [j for j in todo if key(j) not in done]
+    done: dict[str, list[dict]] = {}
+    log = RunLog()
 
     def write() -> None:
         result = {
@@ -249,18 +262,32 @@ def main() -> None:
             "seed": a.seed,
             "planners": planners,
             "held_out": {k: v for k, v in HELD_OUT.items()},
+            "jobs": log.counts(),
             "results": assemble(done, todo, planners),
         }
         write_text_atomic(Path(a.out), json.dumps(result, indent=1, default=str) + "\n")
 
-    with mp.get_context("spawn").Pool(a.workers) as pool:
-        for job, recs in zip(left, pool.imap(run_job, left), strict=True):
-            done[key(job)] = recs
-            write_text_atomic(cache / f"{key(job)}.json", json.dumps(recs))
+    def on_job(job: Job, state: str) -> None:
+        if state == "failed":
+            print(f"{job.key}: failed: {log.failed[job.key]}", flush=True)
+            return
+        cached = load_cached(job_path(cache, job), job.digest)
+        assert cached is not None  # run_jobs wrote it before telling
+        done[job.key] = cached["records"]
+        if state == "computed":
             write()
-            eta = np.mean([r["eta"] for r in recs if r["eta"] is not None])
-            print(f"{key(job)}: eta {eta:.3f}", flush=True)
+            eta = np.mean([r["eta"] for r in done[job.key] if r["eta"] is not None])
+            print(f"{job.key}: eta {eta:.3f}", flush=True)
+
+    backend = make_backend("local", a.workers)
+    try:
+        run_jobs(todo, cache, backend, log, on_job=on_job)
+    finally:
+        backend.close()
     write()
+    print(f"jobs: {log.summary()} (cache {cache})", flush=True)
+    if log.failed:
+        sys.exit(1)
 
 
 if __name__ == "__main__":
