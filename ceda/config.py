@@ -620,15 +620,33 @@ def fit_roster(data: dict[str, Any], changed: set[str]) -> None:
 
 def load_yaml_mapping(path: str | os.PathLike[str]) -> dict[str, Any]:
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"config file {str(p)!r} is a folder, not a YAML file")
     if not p.is_file():
         raise ConfigError(f"config file {str(p)!r} does not exist")
     try:
         data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as exc:
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
         raise ConfigError(f"config file {str(p)!r} is not valid YAML: {exc}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {str(p)!r} must hold a mapping at the top level")
     return data
+
+
+def load_env_yaml(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The env fields of a YAML file: its ``env:`` section (``ceda config --out``, a
+    preset), or the whole file when it has none (bare env fields)."""
+    data = load_yaml_mapping(path)
+    if "env" not in data:
+        return data
+    env = data["env"]
+    if not isinstance(env, dict):
+        # `env:` with nothing (or not a mapping) under it; often fields left unindented
+        raise ConfigError(
+            f"config file {str(path)!r}: 'env:' must hold a mapping of env fields, got "
+            f"{env!r} (indent the fields under it, or drop the line)"
+        )
+    return env
 
 
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:

@@ -14,11 +14,10 @@ validation seeds 100 000+ of the hard suite and ``baseline``; the best is ``best
 from __future__ import annotations
 
 import copy
-import csv
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -35,6 +34,7 @@ from ceda.agents.checkpoint import (
 from ceda.agents.set_network import SetQNetwork
 from ceda.agents.set_policy import SetPolicy, set_payload, set_sizes
 from ceda.agents.tokens import F_ME, F_PARTNER, F_PATIENT, F_STAGE, Tokens
+from ceda.agents.training_log import open_log
 from ceda.agents.worlds import WorldDistribution, scenario_config
 from ceda.config import HARD_SCENARIOS, RewardConfig, write_text_atomic
 from ceda.env.core import VecDroneDeliveryEnv
@@ -52,6 +52,9 @@ class SetTrainConfig:
     seed: int = 0
     rounds: int = 400  # world draws, num_envs episodes each
     minutes: float = 0.0  # stop after this much training wall time (0: no limit)
+    # a checkpoint (no evaluation) at the end of the first round this long after the last
+    # one, so a kill loses minutes, not the eval_every rounds between evaluations
+    checkpoint_minutes: float = 2.0
     num_envs: int = 16
     d: int = 64
     heads: int = 4
@@ -85,6 +88,11 @@ class SetTrainConfig:
     )
 
     def __post_init__(self) -> None:
+        for f in fields(self):  # NaN passes every range check below: refuse it by name
+            v = getattr(self, f.name)
+            if isinstance(v, float) and not math.isfinite(v):
+                hint = " (0: no limit)" if f.name == "minutes" else ""
+                raise ConfigError(f"{f.name} = {v} must be a finite number{hint}")
         for name, lo in (("rounds", 1), ("num_envs", 1), ("batch_size", 1), ("eval_every", 1)):
             v = getattr(self, name)
             if not isinstance(v, int) or v < lo:
@@ -93,6 +101,10 @@ class SetTrainConfig:
             raise ConfigError(f"gamma = {self.gamma} is out of range (0, 1]")
         if self.minutes < 0:
             raise ConfigError(f"minutes = {self.minutes} is out of range [0, inf)")
+        if self.checkpoint_minutes <= 0:
+            raise ConfigError(
+                f"checkpoint_minutes = {self.checkpoint_minutes} is out of range (0, inf)"
+            )
         for name in ("eps_start", "eps_end"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
@@ -264,15 +276,21 @@ def train_set(cfg: SetTrainConfig, out: str | Path, resume: bool = False, quiet:
         c = SetCounters(**ck["counters"])
         rng.bit_generator.state = json.loads(ck["rng"])
     else:
-        out.mkdir(parents=True, exist_ok=True)
-        if cfg.init:  # the path may later hold another network: keep what it held
+        init = None
+        if cfg.init:  # loaded before the folder is made: a refused --init leaves nothing
             start_from(net, cfg.init)
             target.load_state_dict(net.state_dict())
+            # the path may later hold another network: keep what it held
             init = {"init": cfg.init, "sha256_16": file_digest(cfg.init)}
+        out.mkdir(parents=True, exist_ok=True)
+        if init is not None:
             write_text_atomic(out / "init.json", json.dumps(init) + "\n")
         write_text_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1) + "\n")
-    log = _Log(out, resume)
+    # on a resume, the logs are cut back to what the checkpoint covers (the rounds after
+    # it are played again)
+    log = _Log(out, c if resume else None)
     t0, wall0 = time.perf_counter(), c.wall_s
+    last_checkpoint = t0
     policy = SetPolicy(net, seed=cfg.seed, **_execution(cfg))
 
     def wall() -> float:
@@ -287,14 +305,15 @@ def train_set(cfg: SetTrainConfig, out: str | Path, resume: bool = False, quiet:
     def budget_left() -> bool:
         return c.rounds_done < cfg.rounds and not (cfg.minutes and wall() >= 60 * cfg.minutes)
 
-    def save() -> None:  # evaluate, then checkpoint (also where the wall-time budget ends)
-        _evaluate(cfg, net, c, log, out, wall())
+    def checkpoint() -> None:
+        nonlocal last_checkpoint
         c.wall_s = wall()
         payload = set_payload(net, {"target": target.state_dict()})
         payload |= {"optimizer": opt.state_dict(), "counters": asdict(c)}
         payload |= {"rng": json.dumps(rng.bit_generator.state), "config": asdict(cfg)}
         payload |= _execution(cfg)
         save_checkpoint(out / "checkpoint.pt", payload)
+        last_checkpoint = time.perf_counter()
 
     if cfg.init and not resume:  # round 0: the starting network's validation score
         _evaluate(cfg, net, c, log, out, wall())
@@ -305,14 +324,20 @@ def train_set(cfg: SetTrainConfig, out: str | Path, resume: bool = False, quiet:
         seeds = [10**9 + 10**6 * cfg.seed + 10**3 * c.rounds_done + i for i in range(cfg.num_envs)]
         loss = play_round(cfg, world, seeds, policy, target, opt, buf, c, rng, eps)
         c.rounds_done += 1
-        for rec in loss["records"]:
-            log.episode(c, world, rec, eps, loss["loss"], wall())
+        first = c.episodes - len(loss["records"])
+        for i, (w, rec) in enumerate(loss["records"]):
+            log.episode(c, first + i, seeds[w], world, rec, eps, loss["loss"], wall())
         if c.rounds_done % cfg.eval_every == 0 or not budget_left():
-            save()
+            # evaluate, then checkpoint (also where the wall-time budget ends)
+            _evaluate(cfg, net, c, log, out, wall())
+            checkpoint()
+        elif time.perf_counter() - last_checkpoint >= 60 * cfg.checkpoint_minutes:
+            checkpoint()
         if not quiet:
+            eta = np.mean([r["eta"] for _, r in loss["records"]])
             print(
                 f"round {c.rounds_done} eps {eps:.2f} rows {c.rows} updates {c.updates} "
-                f"loss {loss['loss']:.3f} eta {np.mean([r['eta'] for r in loss['records']]):.3f}",
+                f"loss {loss['loss']:.3f} eta {eta:.3f}",
                 flush=True,
             )
     log.close()
@@ -340,7 +365,8 @@ def start_from(net: SetQNetwork, path: str | Path) -> None:
 
 def play_round(cfg, world, seeds, policy, target, opt, buf, c, rng, eps) -> dict[str, Any]:
     """One round: ``num_envs`` episodes of ``world`` played together, every decision
-    transition stored, updates made as rows arrive."""
+    transition stored, updates made as rows arrive. ``records``: ``(world index, SPEC §5
+    metrics)`` in the order the episodes ended."""
     env = VecDroneDeliveryEnv(len(seeds), world, seed=0, autoreset=False)
     env.reset_worlds(list(range(len(seeds))), seeds)
     policy.reset(env)
@@ -365,7 +391,7 @@ def play_round(cfg, world, seeds, policy, target, opt, buf, c, rng, eps) -> dict
         c.rows += open_.close(np.repeat(ended[:, None], n, 1), buf, None, terminal=True)
         c.env_steps += int(live.sum())
         for w in np.flatnonzero(ended):
-            records.append(res.info["metrics"][w])
+            records.append((int(w), res.info["metrics"][w]))
         live &= ~ended
         if buf.size >= max(cfg.learning_starts, cfg.batch_size):
             c.update_debt += cfg.updates_per_row * (c.rows - seen)
@@ -403,6 +429,7 @@ class _Log:
     EPISODE = (
         "round",
         "episode",
+        "seed",
         "num_drones",
         "num_patients",
         "width",
@@ -423,23 +450,23 @@ class _Log:
         "wall_s",
     )
 
-    def __init__(self, out: Path, resume: bool) -> None:
-        mode = "a" if resume else "w"
-        self.ep_fh = (out / "episodes.csv").open(mode, newline="")
-        self.ep = csv.DictWriter(self.ep_fh, fieldnames=self.EPISODE)
-        self.ev_fh = (out / "eval.csv").open(mode, newline="")
-        self.ev = csv.DictWriter(
-            self.ev_fh, fieldnames=["round", "updates", "wall_s", "score", *VALIDATION]
-        )
-        if not resume:
-            self.ep.writeheader()
-            self.ev.writeheader()
+    def __init__(self, out: Path, resumed: SetCounters | None) -> None:
+        # episode rows are written round by round, so the checkpoint's are the first
+        # `episodes`; evaluation rows carry the round they were made at
+        at = None if resumed is None else resumed.episodes
+        self.ep_fh, self.ep = open_log(out / "episodes.csv", self.EPISODE, at)
+        at = None if resumed is None else resumed.rounds_done
+        cols = ["round", "updates", "wall_s", "score", *VALIDATION]
+        self.ev_fh, self.ev = open_log(out / "eval.csv", cols, at, key="round")
 
-    def episode(self, c: SetCounters, world, rec, eps, loss, wall) -> None:
+    def episode(self, c: SetCounters, episode: int, seed: int, world, rec, eps, loss, wall):
+        """One finished episode; ``episode`` numbers the run's episodes from 0 in the
+        order they ended, ``seed`` is its training seed."""
         self.ep.writerow(
             {
                 "round": c.rounds_done,
-                "episode": c.episodes,
+                "episode": episode,
+                "seed": seed,
                 "num_drones": world.num_drones,
                 "num_patients": world.num_patients,
                 "width": world.width,

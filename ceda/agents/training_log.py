@@ -7,14 +7,17 @@
 from __future__ import annotations
 
 import csv
+import io
 import math
 from collections import deque
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from ceda.config import write_text_atomic
 from ceda.env.metrics import METRIC_KEYS
 from ceda.env.reward import REWARD_TERMS
 
@@ -43,6 +46,35 @@ def episode_columns(n: int) -> list[str]:
     ]
 
 
+def open_log(
+    path: Path, cols: Sequence[str], resume_at: int | None, key: str | None = None
+) -> tuple[Any, csv.DictWriter]:
+    """Open a run's CSV log for appending rows, header first.
+
+    On a resume (``resume_at`` given) only the rows the checkpoint covers are kept: the
+    first ``resume_at`` rows, or with ``key`` the rows whose ``key`` column is at most
+    ``resume_at``. The resumed run redoes the rest, so a row written after the checkpoint
+    (a ``kill -9`` between the two) would otherwise appear twice. The kept rows are
+    rewritten atomically: a kill during the rewrite leaves the old file whole.
+    """
+    kept: list[dict[str, str]] = []
+    if resume_at is not None and path.exists():
+        with path.open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        if key is None:
+            kept = rows[:resume_at]
+        else:
+            kept = [r for r in rows if r.get(key, "").isdigit() and int(r[key]) <= resume_at]
+    text = io.StringIO()
+    # a log written before a column was added keeps its rows, the new column empty
+    writer = csv.DictWriter(text, fieldnames=list(cols), restval="", extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(kept)
+    write_text_atomic(path, text.getvalue())
+    fh = path.open("a", newline="")
+    return fh, csv.DictWriter(fh, fieldnames=list(cols))
+
+
 class TrainingLog:
     """CSV files (and TensorBoard when installed) of one run folder."""
 
@@ -55,8 +87,10 @@ class TrainingLog:
             "train_wall_s",
             *(f"{k}_{s}" for k in EVAL_KEYS for s in ("mean", "ci95_low", "ci95_high")),
         ]
-        self.episodes = self._open(out / "episodes.csv", self.episode_cols, resume_at)
-        self.evals = self._open(out / "eval.csv", self.eval_cols, resume_at, by_count=False)
+        # episode rows are in finish order, so the checkpoint's are the first
+        # `episodes_done`; evaluation rows carry the count they were made at
+        self.episodes = open_log(out / "episodes.csv", self.episode_cols, resume_at)
+        self.evals = open_log(out / "eval.csv", self.eval_cols, resume_at, key="episode")
         self.tb = None
         try:
             from torch.utils.tensorboard import SummaryWriter
@@ -64,28 +98,6 @@ class TrainingLog:
             self.tb = SummaryWriter(str(out / "tb"), purge_step=resume_at)
         except Exception:  # tensorboard is optional
             self.tb = None
-
-    @staticmethod
-    def _open(
-        path: Path, cols: list[str], resume_at: int | None, by_count: bool = True
-    ) -> tuple[Any, csv.DictWriter]:
-        kept: list[dict[str, str]] = []
-        if resume_at is not None and path.exists():
-            # drop rows written after the checkpoint (the resumed run redoes that work):
-            # episode rows are in finish order, so the checkpoint's rows are the first
-            # `episodes_done`; evaluation rows carry the count they were made at
-            with path.open(newline="") as fh:
-                rows = list(csv.DictReader(fh))
-            if by_count:
-                kept = rows[:resume_at]
-            else:
-                kept = [r for r in rows if int(r["episode"]) <= resume_at]
-        fh = path.open("w", newline="")
-        writer = csv.DictWriter(fh, fieldnames=cols)
-        writer.writeheader()
-        writer.writerows(kept)
-        fh.flush()
-        return fh, writer
 
     def episode(self, row: dict[str, Any]) -> None:
         fh, writer = self.episodes

@@ -7,12 +7,15 @@ It imports nothing from the command modules, so ``main`` (which registers them) 
 
 from __future__ import annotations
 
+import math
+import os
 from pathlib import Path
 from typing import Annotated, NoReturn
 
 import typer
 
 from ceda.config import EnvConfig, apply_overrides
+from ceda.errors import CedaError
 
 ScenarioOpt = Annotated[str, typer.Option("--scenario", help="Named scenario (SPEC §7).")]
 SetOpt = Annotated[
@@ -31,14 +34,85 @@ def build_env_config(
     """Scenario, then a YAML file, then ``--set`` overrides (later wins)."""
     cfg = EnvConfig.scenario(scenario)
     if config is not None:
-        from ceda.config import load_yaml_mapping
+        from ceda.config import load_env_yaml
 
-        data = load_yaml_mapping(config)
-        data = data.get("env", data)
+        data = load_env_yaml(config)
         cfg = apply_overrides(cfg, {f"env.{k}": v for k, v in data.items()}, prefix="env")
     if overrides:
         cfg = apply_overrides(cfg, overrides, prefix="env")
     return cfg
+
+
+def _check_parents(path: Path, option: str) -> None:
+    # the nearest existing ancestor must be a folder we may write in: else the write (or
+    # mkdir) would fail, with a traceback, only after the work was done
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise CedaError(
+                    f"{option} {str(path)!r} cannot be created: {str(parent)!r} is a file"
+                )
+            if not os.access(parent, os.W_OK):
+                raise CedaError(
+                    f"{option} {str(path)!r} cannot be created: {str(parent)!r} is not writable"
+                )
+            return
+
+
+def check_output_file(path: Path | None, option: str) -> None:
+    """Refuse, before any work, a file path that cannot be written: an existing folder,
+    a path below a file, an unwritable folder. ``None`` (not asked for) passes."""
+    if path is None:
+        return
+    if path.is_dir():
+        raise CedaError(f"{option} {str(path)!r} is a folder: name the file to write")
+    _check_parents(path, option)
+
+
+def check_output_dir(path: Path | None, option: str) -> None:
+    """Refuse, before any work, a folder path that cannot be a folder: an existing file,
+    a path below a file, an unwritable parent. ``None`` passes."""
+    if path is None:
+        return
+    if path.exists() and not path.is_dir():
+        raise CedaError(f"{option} {str(path)!r} is a file: name a folder")
+    if not path.exists():
+        _check_parents(path, option)
+
+
+def check_input_file(path: Path, option: str) -> None:
+    """A file to read: it exists and is not a folder (said as such, not 'does not exist')."""
+    if path.is_dir():
+        raise CedaError(f"{option} {str(path)!r} is a folder, not a file")
+    if not path.exists():
+        raise CedaError(f"{option} {str(path)!r} does not exist")
+
+
+def check_checkpoint_file(path: Path, option: str) -> None:
+    """A checkpoint to read: a file ``torch.save`` wrote (a zip archive). Checked here so a
+    text or foreign file is named as such, not by the unpickler's bare byte value ('101');
+    a damaged zip is left to the loader, which says it is truncated or corrupted."""
+    check_input_file(path, option)
+    with path.open("rb") as fh:
+        magic = fh.read(4)
+    if magic != b"PK\x03\x04":
+        raise CedaError(f"{option} {str(path)!r} is not a checkpoint (not a file torch.save wrote)")
+
+
+def check_policy_spec(spec: str, option: str) -> None:
+    """A ``--policy`` value that names a checkpoint by path must be a checkpoint file
+    (registered and shipped names pass)."""
+    from ceda.policies.resolve import SHIPPED, is_checkpoint
+
+    if spec not in SHIPPED and is_checkpoint(spec):
+        check_checkpoint_file(Path(spec), option)
+
+
+def check_finite(value: float | None, option: str, what: str) -> None:
+    """NaN and infinity pass typer's range checks (every comparison with NaN is false):
+    name them here, with what is allowed."""
+    if value is not None and not math.isfinite(value):
+        raise CedaError(f"{option} {value} is not a number: {what}")
 
 
 def fail(exc: Exception, code: int = 2) -> NoReturn:

@@ -121,8 +121,7 @@ FeedforwardOpt = Annotated[
 ]
 SyncOpt = Annotated[
     float | None,
-    typer.Option(
-        min=0.0,
+    typer.Option(  # no min=: typer's range message would not name a NaN (checked in _setup)
         help="hold pacing: the lag that holds the world (m; default one cell). 0: the fixed "
         "4 Hz world (--pacing fixed).",
     ),
@@ -197,7 +196,12 @@ def fly_cmd(
 
 def _setup(o: dict[str, Any]) -> dict[str, Any]:
     """Check the options and build the world, the flight config, the policy, the backend."""
-    from ceda.cli.common import build_env_config
+    from ceda.cli.common import (
+        build_env_config,
+        check_finite,
+        check_output_dir,
+        check_policy_spec,
+    )
     from ceda.errors import CedaError
     from ceda.flight.backends import BACKENDS, KinematicBackend
     from ceda.flight.conditions import SWEEP, parse_condition
@@ -209,6 +213,14 @@ def _setup(o: dict[str, Any]) -> dict[str, Any]:
         raise CedaError(f"episodes = {o['episodes']} must be >= 1")
     if o["seed"] < 0:
         raise CedaError(f"seed = {o['seed']} must be >= 0")
+    # the output folders first: a bad one would fail only after the episodes were flown
+    check_output_dir(o["out"], "--out")
+    check_output_dir(o["figures"], "--figures")
+    check_policy_spec(o["policy"], "--policy")
+    tol = o["sync_tolerance"]
+    check_finite(tol, "--sync-tolerance", "give the lag in metres, >= 0")
+    if tol is not None and tol < 0:
+        raise CedaError(f"--sync-tolerance {tol} must be >= 0 (metres)")
     if o["sweep"]:
         if o["condition"]:
             raise CedaError(f"--sweep flies {', '.join(SWEEP)}: drop --condition {o['condition']}")
@@ -225,7 +237,13 @@ def _setup(o: dict[str, Any]) -> dict[str, Any]:
                 raise CedaError(f"{opt} {o[key]!r} applies to --backend mavsdk only")
     env_cfg = build_env_config(o["scenario"], o["set_"])
     for c in conds:
-        c.apply(env_cfg)  # a condition must make a valid world
+        horizon = c.apply(env_cfg).horizon  # a condition must make a valid world
+        # a delay of a whole episode or more: no action would ever reach the vehicles
+        if c.delay >= horizon:
+            raise CedaError(
+                f"--delay {c.delay} is out of range [0, {horizon - 1}]: the episode lasts "
+                f"{horizon} steps (env.horizon)"
+            )
     flight = _flight_config(o)
     pol = resolve_policy(o["policy"], env_cfg)
     if o["backend"] == "kinematic":

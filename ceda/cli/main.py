@@ -9,7 +9,17 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from ceda.cli.common import ConfigOpt, ScenarioOpt, SetOpt, build_env_config, fail, json_clean
+from ceda.cli.common import (
+    ConfigOpt,
+    ScenarioOpt,
+    SetOpt,
+    build_env_config,
+    check_output_dir,
+    check_output_file,
+    check_policy_spec,
+    fail,
+    json_clean,
+)
 from ceda.config import EnvConfig, write_text_atomic
 from ceda.errors import CedaError
 
@@ -39,6 +49,7 @@ def config_cmd(
     import yaml
 
     try:
+        check_output_file(out, "--out")
         cfg = build_env_config(scenario, set_, config)
     except CedaError as exc:
         fail(exc)
@@ -72,6 +83,7 @@ def demo_cmd(
     from ceda.replay.trace import record_episode
 
     try:
+        check_output_dir(out, "--out")
         cfg = build_env_config(scenario, set_)
         names = ["ceda", "naive_nnpw", "smart_edf", "smart_nnpw"]
         policies = {name: resolve_policy(name, cfg) for name in names}
@@ -105,13 +117,12 @@ def demo_cmd(
 
 
 def _make_policies(
-    names: list[str], cfg: EnvConfig, execution: str, ablate: str | None
+    names: list[str], cfg: EnvConfig, execution: str, groups: tuple[str, ...]
 ) -> dict[str, object]:
     """Registered names and checkpoint paths -> policies (``both``: two per checkpoint)."""
     from ceda.policies.resolve import is_checkpoint, resolve_policy
 
     modes = ("centralized", "decentralized") if execution == "both" else (execution,)
-    groups = tuple(g.strip() for g in ablate.split(",") if g.strip()) if ablate else ()
     out: dict[str, object] = {}
     for name in names:
         if not is_checkpoint(name):
@@ -121,6 +132,43 @@ def _make_policies(
             label = name if len(modes) == 1 else f"{name}:{mode}"
             out[label] = resolve_policy(name, cfg, mode, groups)
     return out
+
+
+def _split(value: str | None, option: str) -> list[str]:
+    """A comma-separated option's items; one that names nothing (``,``) is refused rather
+    than read as 'all'."""
+    if value is None:
+        return []
+    items = [v.strip() for v in value.split(",") if v.strip()]
+    if not items:
+        raise CedaError(f"{option} {value!r} names nothing: give comma-separated names")
+    return items
+
+
+def _learned_options(names: list[str], execution: str, ablate: str | None) -> tuple[str, ...]:
+    """Check --execution and --ablate, which only a checkpoint reads: a bad value, or
+    either one given with no checkpoint to apply it to, is refused (not ignored)."""
+    from ceda.agents.policy import EXECUTIONS
+    from ceda.env.observation import ABLATION_GROUPS
+    from ceda.policies.resolve import is_checkpoint
+
+    allowed = (*EXECUTIONS, "both")
+    if execution not in allowed:
+        raise CedaError(f"--execution {execution!r} is unknown: choose one of {', '.join(allowed)}")
+    groups = tuple(_split(ablate, "--ablate"))
+    for g in groups:
+        if g not in ABLATION_GROUPS:
+            raise CedaError(f"--ablate {g!r} is unknown: choose from {', '.join(ABLATION_GROUPS)}")
+    if not any(is_checkpoint(n) for n in names):
+        given = [f"--execution {execution}"] if execution != "centralized" else []
+        given += [f"--ablate {ablate}"] if groups else []
+        if given:
+            verb = "apply" if len(given) > 1 else "applies"
+            which = f"{names[0]!r} is not one" if len(names) == 1 else f"none of {names} is"
+            raise CedaError(
+                f"{' and '.join(given)} {verb} to learned policies (checkpoints) only: {which}"
+            )
+    return groups
 
 
 @app.command("evaluate")
@@ -153,12 +201,18 @@ def evaluate_cmd(
     only: Annotated[
         str | None, typer.Option(help="With --suite: comma-separated scenarios of it.")
     ] = None,
-    workers: Annotated[int, typer.Option(min=1, help="With --suite: parallel jobs.")] = 1,
+    # None: not given (the suite's defaults are 1 and 25), so that giving one without
+    # --suite can be refused instead of ignored
+    workers: Annotated[
+        int | None, typer.Option(min=1, help="With --suite: parallel jobs [default: 1].")
+    ] = None,
     cache: Annotated[
         Path | None,
         typer.Option(help="With --suite: job cache folder (default: beside --json)."),
     ] = None,
-    chunk: Annotated[int, typer.Option(min=1, help="With --suite: episodes per job.")] = 25,
+    chunk: Annotated[
+        int | None, typer.Option(min=1, help="With --suite: episodes per job [default: 25].")
+    ] = None,
 ) -> None:
     """Run seeded episodes of one or more policies; print SPEC §5 metrics with 95% CIs.
 
@@ -180,29 +234,49 @@ def evaluate_cmd(
 
         typer.echo("\n".join(sorted([*available(), *(f"{n} (shipped)" for n in SHIPPED)])))
         return
-    names = [n.strip() for n in compare.split(",") if n.strip()] if compare else [policy]
+    try:
+        names = _split(compare, "--compare") if compare is not None else [policy]
+        for name in names:
+            check_policy_spec(name, "--compare" if compare is not None else "--policy")
+        # every output path is checked before the first episode: a bad one would fail
+        # only when the results are written, with the work lost
+        check_output_file(json_out, "--json")
+    except CedaError as exc:
+        fail(exc)
     if suite is not None:
-        from ceda.experiments.suite import SuiteRun, evaluate_suite, suite_scenarios
+        from ceda.experiments.suite import SuiteRun, default_cache, evaluate_suite, suite_scenarios
 
         try:
             if execution != "centralized" or ablate:
                 raise CedaError("--execution/--ablate apply to one scenario, not to --suite")
-            picked = [s.strip() for s in only.split(",") if s.strip()] if only else []
+            picked = _split(only, "--only")
+            check_output_dir(cache if cache is not None else default_cache(json_out), "--cache")
             scenarios = suite_scenarios(suite, picked)
             run = SuiteRun(
-                suite, scenarios, tuple(names), episodes, seed, num_envs, chunk, tuple(set_ or ())
+                suite,
+                scenarios,
+                tuple(names),
+                episodes,
+                seed,
+                num_envs,
+                25 if chunk is None else chunk,
+                tuple(set_ or ()),
             )
-            evaluate_suite(run, workers, cache, json_out)
+            evaluate_suite(run, 1 if workers is None else workers, cache, json_out)
         except CedaError as exc:
             fail(exc)
         if json_out is not None:
             typer.echo(f"wrote {json_out}")
         return
-    if only is not None:
-        fail(CedaError("--only selects scenarios of a --suite"))
     try:
+        if only is not None:
+            raise CedaError(f"--only selects scenarios of a --suite: drop --only {only!r}")
+        for option, value in (("--workers", workers), ("--cache", cache), ("--chunk", chunk)):
+            if value is not None:
+                raise CedaError(f"{option} {value} applies to --suite runs only: drop it")
+        groups = _learned_options(names, execution, ablate)
         cfg = build_env_config(scenario, set_)
-        policies = _make_policies(names, cfg, execution, ablate)
+        policies = _make_policies(names, cfg, execution, groups)
     except CedaError as exc:
         fail(exc)
     names = list(policies)
@@ -271,6 +345,10 @@ def train_cmd(
     from ceda.agents.config import load_preset
     from ceda.agents.train import load_run_config, train
 
+    try:
+        check_output_dir(out, "--out")
+    except CedaError as exc:
+        fail(exc)
     if seeds is not None:
         from ceda.cli.reproduce import train_seeds
 
@@ -327,6 +405,7 @@ def curves_cmd(
     from ceda.experiments.curves import plot_training
 
     try:
+        check_output_file(out, "--out")
         path = plot_training(run, out or run / "curves.png", window)
     except CedaError as exc:
         fail(exc)
@@ -346,8 +425,9 @@ def bench_cmd(
     from ceda.bench import run_suite
 
     try:
+        check_output_file(json_out, "--json")
         run_suite(quick=quick, json_path=json_out, sections=tuple(section or ()))
-    except ValueError as exc:
+    except (CedaError, ValueError) as exc:
         fail(exc)
 
 

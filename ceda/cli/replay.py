@@ -7,7 +7,16 @@ from typing import Annotated
 
 import typer
 
-from ceda.cli.common import ConfigOpt, ScenarioOpt, SetOpt, build_env_config, fail
+from ceda.cli.common import (
+    ConfigOpt,
+    ScenarioOpt,
+    SetOpt,
+    build_env_config,
+    check_input_file,
+    check_output_file,
+    check_policy_spec,
+    fail,
+)
 
 
 def register(app: typer.Typer) -> None:
@@ -68,6 +77,19 @@ def replay_cmd(
     from ceda.replay.html import write_html
 
     try:
+        # every output path is checked before the episode is recorded, not when written
+        for path, option in ((out, "--out"), (gif, "--gif"), (mp4, "--mp4")):
+            check_output_file(path, option)
+        check_output_file(save_trace, "--save-trace")
+        if save_trace is not None and compare is not None:
+            check_output_file(_compare_path(save_trace), "--save-trace (its --compare twin)")
+        check_output_file(screenshot, "--screenshot")
+        if trace is not None:
+            check_input_file(trace, "TRACE")
+        else:
+            check_policy_spec(policy, "--policy")
+        if compare is not None:
+            check_policy_spec(compare, "--compare")
         if mp4 is not None:  # say so before minutes of recording, not after
             from ceda.replay.animate import FFMPEG_HINT, ffmpeg_path
 
@@ -91,7 +113,7 @@ def replay_cmd(
         main.save(save_trace)
         typer.echo(f"wrote {save_trace}")
         if len(traces) > 1:
-            other = save_trace.with_name(f"{save_trace.stem}.compare{save_trace.suffix or '.json'}")
+            other = _compare_path(save_trace)
             traces[1].save(other)
             typer.echo(f"wrote {other}")
     write_html(traces, out)
@@ -116,3 +138,8 @@ def replay_cmd(
             typer.echo(f"wrote {screenshot}")
     except CedaError as exc:
         fail(exc)
+
+
+def _compare_path(save_trace: Path) -> Path:
+    """Where ``--save-trace`` puts the ``--compare`` episode's trace."""
+    return save_trace.with_name(f"{save_trace.stem}.compare{save_trace.suffix or '.json'}")

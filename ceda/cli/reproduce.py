@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from ceda.cli.common import fail
+from ceda.cli.common import check_output_dir, check_policy_spec, fail
 from ceda.errors import CedaError
 
 if TYPE_CHECKING:
@@ -29,6 +29,7 @@ def parse_fleet(values: list[str] | None) -> dict[int, str]:
             raise CedaError(
                 f"--fleet-policy {v!r} must look like N=CHECKPOINT, e.g. 3=runs/n3/best.pt"
             )
+        check_policy_spec(path.strip(), f"--fleet-policy {v!r}:")
         out[int(n)] = path.strip()
     return out
 
@@ -135,6 +136,9 @@ def reproduce_cmd(
             raise CedaError(f"backend {backend!r} is unknown: choose one of {', '.join(BACKENDS)}")
         if address and backend != "ray":
             raise CedaError("--address applies to --backend ray only")
+        check_output_dir(out, "--out")
+        if policy is not None:
+            check_policy_spec(policy, "--policy")
         opts = Options(
             out=out,
             quick=quick,

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from ceda.cli.common import fail
+from ceda.cli.common import check_checkpoint_file, check_output_dir, fail
 from ceda.errors import CedaError
 
 
@@ -33,14 +32,30 @@ def train_set_cmd(
     eval_episodes: Annotated[
         int, typer.Option(help="Validation episodes per scenario at each evaluation.")
     ] = 4,
-    eval_every: Annotated[int, typer.Option(help="Rounds between validation evaluations.")] = 20,
+    eval_every: Annotated[
+        int, typer.Option(help="Rounds between validation evaluations (each checkpoints).")
+    ] = 20,
+    checkpoint_minutes: Annotated[
+        float | None,
+        typer.Option(
+            help="Also checkpoint after the first round this long after the last checkpoint "
+            "(wall minutes; a kill loses at most about this much) [default: 2, or the run's "
+            "with --resume]."
+        ),
+    ] = None,
     calm_stages: Annotated[
         bool, typer.Option(help="Staging and hold cells avoid wind cells.")
     ] = False,
     home_waits: Annotated[
         bool, typer.Option(help='"land" while patients are to come waits by the own zone.')
     ] = False,
-    resume: Annotated[bool, typer.Option(help="Continue the run in --out.")] = False,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            help="Continue the run in --out from its last checkpoint (its saved config; "
+            "--rounds, --minutes and --checkpoint-minutes apply)."
+        ),
+    ] = False,
     quiet: Annotated[bool, typer.Option(help="No per-round line.")] = False,
 ) -> None:
     """Train the token-set CEDA (any M and N, positioning choices) over a world distribution."""
@@ -51,12 +66,31 @@ def train_set_cmd(
     from ceda.config import from_dict
 
     try:
+        # the run folder is checked before anything is made or trained
+        check_output_dir(out, "--out")
         if resume:
-            if not (out / "checkpoint.pt").exists():
+            if not (out / "checkpoint.pt").is_file():
                 raise CedaError(f"cannot resume: {str(out / 'checkpoint.pt')!r} does not exist")
-            # the saved config whole (its world distribution and reward included)
-            saved = from_dict(SetTrainConfig, json.loads((out / "config.json").read_text()))
-            cfg = dataclasses.replace(saved, rounds=rounds, minutes=minutes)
+            saved_at = out / "config.json"
+            if not saved_at.is_file():
+                raise CedaError(
+                    f"cannot resume: {str(saved_at)!r} (the run's config) does not exist"
+                )
+            try:
+                data = json.loads(saved_at.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                raise CedaError(
+                    f"cannot resume: {str(saved_at)!r} is not valid JSON: {exc}"
+                ) from None
+            if not isinstance(data, dict):
+                raise CedaError(f"cannot resume: {str(saved_at)!r} does not hold a config")
+            # the saved config whole (its world distribution and reward included), with
+            # what a resume may change set before it is checked (so a run saved with the
+            # "minutes": NaN of old versions resumes with --minutes)
+            data |= {"rounds": rounds, "minutes": minutes}
+            if checkpoint_minutes is not None:
+                data["checkpoint_minutes"] = checkpoint_minutes
+            cfg = from_dict(SetTrainConfig, data)
         else:
             if (out / "checkpoint.pt").exists():
                 raise CedaError(f"{str(out)!r} already holds a run: pass --resume to continue it")
@@ -64,6 +98,9 @@ def train_set_cmd(
                 raise CedaError(
                     f"--worlds {worlds!r} is unknown: choose one of {', '.join(DISTRIBUTIONS)}"
                 )
+            if init is not None:
+                check_checkpoint_file(init, "--init")
+            extra = {} if checkpoint_minutes is None else {"checkpoint_minutes": checkpoint_minutes}
             cfg = SetTrainConfig(
                 rounds=rounds,
                 minutes=minutes,
@@ -76,8 +113,15 @@ def train_set_cmd(
                 eval_every=eval_every,
                 calm_stages=calm_stages,
                 home_waits=home_waits,
+                **extra,
             )
         c = train_set(cfg, out, resume=resume, quiet=quiet)
+    except KeyboardInterrupt:
+        if (out / "checkpoint.pt").is_file():
+            typer.echo(f"interrupted: continue from the last checkpoint with --resume --out {out}")
+        else:
+            typer.echo("interrupted before the first checkpoint: nothing to resume")
+        raise typer.Exit(130) from None
     except CedaError as exc:
         fail(exc)
     typer.echo(
