@@ -155,9 +155,11 @@ def test_bad_pyvrp_settings_are_refused_by_name(kwargs):
         HGSSettings(**kwargs)
 
 
-def test_a_solve_past_the_time_guard_is_reported_as_a_timeout():
+def test_a_solve_past_the_failsafe_is_reported_as_a_timeout():
     res = solve_hgs(line_problem(), HGSSettings(time_limit_ms=1e-6))
-    assert not res.found and res.status == "timeout" and res.routes == [[]]
+    assert not res.found and res.status == "timeout" and res.routes == [[]] and res.failsafe
+    assert not solve_hgs(line_problem()).failsafe
+    assert HGSSettings().time_limit_ms >= 1000  # a failsafe, not a budget
 
 
 # ---------------------------------------------------------------------- the policies
@@ -251,6 +253,7 @@ def test_a_timed_out_solve_keeps_the_previous_plan_and_is_counted():
     assert act[0, 0] == int(want)
     stats = policy.stats()
     assert (stats["timeouts"], stats["fallbacks"], stats["failed"]) == (1, 1, 0)
+    assert stats["failsafe"] == 1 and policy.episode_stats(0)["planner_failsafe"] == 1
 
 
 def test_a_failing_solver_keeps_the_previous_plan_and_is_counted(monkeypatch):

@@ -197,11 +197,24 @@ def test_routing_vehicle_that_cannot_get_home_gets_no_route():
 
 
 @pytest.mark.parametrize("search", ["first", "descent", "gls"])
-def test_solver_settings_pass_the_time_limit(search):
-    params = SolverSettings(search=search, time_limit_ms=20).parameters()
-    assert params.time_limit.ToMilliseconds() == 20
-    assert (params.solution_limit == 1) == (search == "first")
-    assert solve(line_problem(), SolverSettings(search=search, time_limit_ms=20)).found
+def test_solver_settings_count_work_and_keep_time_as_a_failsafe(search):
+    settings = SolverSettings(search=search, solution_limit=7, time_limit_ms=2000)
+    params = settings.parameters()
+    assert params.solution_limit == (1 if search == "first" else 7) == settings.solutions
+    # both wall-clock limits are the failsafe (OR-Tools' 100 ms neighbourhood limit too)
+    assert params.time_limit.ToMilliseconds() == params.lns_time_limit.ToMilliseconds() == 2000
+    res = solve(line_problem(), settings)
+    assert res.found and not res.failsafe
+
+
+def test_the_work_budget_stops_the_search_and_the_failsafe_is_told_apart():
+    # guided local search never stops by itself: either the budget or the clock stops it
+    problem = line_problem()
+    budget = solve(problem, SolverSettings(search="gls", solution_limit=3))
+    assert budget.found and not budget.failsafe
+    timed = solve(problem, SolverSettings(search="gls", solution_limit=10**9, time_limit_ms=5))
+    assert timed.found and timed.failsafe and timed.solve_s >= 0.005
+    assert SolverSettings().time_limit_ms >= 1000  # a failsafe, not a budget
 
 
 @pytest.mark.parametrize(
@@ -210,6 +223,8 @@ def test_solver_settings_pass_the_time_limit(search):
         dict(time_limit_ms=-5),
         dict(time_limit_ms=0),
         dict(time_limit_ms=float("nan")),
+        dict(solution_limit=0),
+        dict(solution_limit=2.5),
         dict(search="tabu"),
         dict(replan_every=0),
         dict(safety=0.5),
@@ -230,7 +245,7 @@ def test_bad_routing_problems_are_refused():
         line_problem(close=np.zeros(3))
 
 
-def test_every_solve_is_timed_and_given_the_time_limit(monkeypatch):
+def test_every_solve_is_timed_and_given_the_budget(monkeypatch):
     seen = []
 
     def spy(problem, settings=None):
@@ -238,16 +253,17 @@ def test_every_solve_is_timed_and_given_the_time_limit(monkeypatch):
         return solve(problem, settings)
 
     monkeypatch.setattr(vrp_module, "solve", spy)
-    policy = make_policy("oracle_ortools", time_limit_ms=20)
+    policy = make_policy("oracle_ortools", solution_limit=50, time_limit_ms=5000)
     records = run_episodes(policy, EnvConfig(horizon=60), episodes=1)
     steps = records[0]["steps"]  # the drones fly home from their start cells and land
     assert 50 <= steps <= 60
     stats = policy.stats()
     assert stats["solves"] == len(policy.solve_times) == len(seen) > 0
-    assert all(s.parameters().time_limit.ToMilliseconds() == 20 for s in seen)
+    assert all(s.parameters().solution_limit == 50 for s in seen)
+    assert all(s.parameters().time_limit.ToMilliseconds() == 5000 for s in seen)
     assert all(t > 0 for t in policy.solve_times)
     assert stats["solve_ms_max"] >= stats["solve_ms_mean"] > 0
-    assert stats["decisions"] == steps and stats["failed"] == 0
+    assert stats["decisions"] == steps and stats["failed"] == stats["failsafe"] == 0
 
 
 # ---------------------------------------------------------------------- whole episodes

@@ -35,9 +35,10 @@ routes, cut at the first patient they cannot afford, form a plan; the best is re
 every returned route keeps the battery as the OR-Tools model does.
 
 Search budget (:class:`HGSSettings`): at most ``max_iterations`` iterations, stopping
-after ``patience`` iterations without improvement, with a fixed seed: the result depends
-on the problem (and the warm start) only. ``time_limit_ms`` is a guard: a solve that
-reaches it is reported as timed out, and the caller keeps its previous plan.
+after ``patience`` iterations without improvement, with a fixed seed: work, never wall
+time, so the result depends on the problem (and the warm start) only. ``time_limit_ms``
+is a failsafe (seconds, far above any measured solve): a solve that reaches it is reported
+as timed out (``failsafe``), and the caller keeps its previous plan.
 """
 
 from __future__ import annotations
@@ -61,12 +62,12 @@ _HUGE = 2**40  # "no limit" for PyVRP's integer fields (below its MAX_VALUE)
 @dataclass(frozen=True)
 class HGSSettings:
     """PyVRP's search budget: ``max_iterations`` and ``patience`` (iterations without
-    improvement) stop the search deterministically; ``time_limit_ms`` guards the wall
-    time of the search loop; ``seed`` fixes its random stream."""
+    improvement) stop the search deterministically; ``time_limit_ms`` is the wall-clock
+    failsafe of the search loop; ``seed`` fixes its random stream."""
 
     max_iterations: int = 200
     patience: int = 50
-    time_limit_ms: float = 1000.0
+    time_limit_ms: float = 10_000.0
     seed: int = 0
     penalty: float = 10.0  # per unit of time warp or excess distance, in prize units
     # steps to spare that earn a bonus (0: off, the default). Measured on calibration seeds
@@ -92,7 +93,7 @@ class HGSSettings:
 
 
 class _Budget:
-    """PyVRP stopping criterion: iterations, patience, and the wall-time guard (which
+    """PyVRP stopping criterion: iterations, patience, and the wall-clock failsafe (which
     records that it fired)."""
 
     def __init__(self, settings: HGSSettings) -> None:
@@ -210,9 +211,9 @@ def solve_hgs(
     """Plan routes with PyVRP (see the module docstring). ``initial``: a warm start, per
     vehicle its patients in order (what no longer fits is repaired by the search).
 
-    ``result.status`` is ``"ok"``, ``"timeout"`` (the guard fired: ``found`` is False and
-    the routes are empty, so the caller keeps its previous plan) or ``""`` when no solve
-    was needed."""
+    ``result.status`` is ``"ok"``, ``"timeout"`` (the failsafe fired: ``failsafe`` is
+    True, ``found`` False and the routes empty, so the caller keeps its previous plan) or
+    ``""`` when no solve was needed."""
     settings = settings or HGSSettings()
     v, p = problem.num_vehicles, problem.num_patients
     sc = ScaledProblem.of(problem)
@@ -238,6 +239,7 @@ def solve_hgs(
     routes = model.solve(settings, warm, shift)
     for round_ in range(BATTERY_ROUNDS):
         if routes is None:
+            result.failsafe = True  # an earlier round's plan is kept: which, timing decided
             break
         plan = [[served[c] for c in routes[r]] for r in range(len(use))]
         over = np.array([max(sc.overdraft(k, plan[r], v), 0) for r, k in enumerate(use)])
@@ -332,7 +334,7 @@ class _Model:
     def solve(
         self, settings: HGSSettings, warm: list[list[int]] | None, shift: np.ndarray
     ) -> list[list[int]] | None:
-        """Client routes per used vehicle, or None when the time guard fired. ``shift``:
+        """Client routes per used vehicle, or None when the failsafe fired. ``shift``:
         per vehicle the longest route duration allowed (time units, waiting included)."""
         from pyvrp import ProblemData, Route, Solution, VehicleType
         from pyvrp import solve as pyvrp_solve

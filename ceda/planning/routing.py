@@ -6,14 +6,17 @@ patient that may be visited once, inside its time window, or dropped for a penal
 Times are in expected steps from now, energy in battery units; both are scaled to integers
 for the solver (``TIME_SCALE`` units per step).
 
-Search budgets (:class:`SolverSettings`):
+Search budgets (:class:`SolverSettings`) count work, never wall time, so a plan depends on
+the problem only, whatever else the machine runs:
 
 * ``"first"``: the first solution only (``PATH_CHEAPEST_ARC``);
 * ``"descent"`` (default): the first solution improved by greedy local search until no move
-  improves it. Both stop on their own, so the result depends only on the problem, never on
-  the machine's speed; the time limit is a guard that small problems never reach;
-* ``"gls"``: guided local search, which runs until the time limit: better plans on large
-  problems, but the result then depends on timing (not reproducible run to run).
+  improves it, or until ``solution_limit`` solutions (a cap the planners' problems never
+  reach: at most 47 on the 20 000 solves measured in ``docs/baselines.md``);
+* ``"gls"``: guided local search, which never stops by itself: ``solution_limit`` ends it.
+
+``time_limit_ms`` is a failsafe only: seconds, far above any measured solve; a solve it
+stops is marked (:attr:`RoutingResult.failsafe`) and the planners count it.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from ceda.errors import CedaError
 TIME_SCALE = 10  # solver time units per step
 PENALTY_UNIT = 10**7  # drop penalty per unit of weight: above any route's time cost
 SEARCHES = ("first", "descent", "gls")
-TIMED_OUT = ("ROUTING_PARTIAL_SUCCESS_LOCAL_OPTIMUM_NOT_REACHED", "ROUTING_FAIL_TIMEOUT")
+FAIL_TIMEOUT = "ROUTING_FAIL_TIMEOUT"  # the time limit fired before any plan
 _FAR = 10**6  # steps standing in for an unreachable cell
 
 
@@ -40,16 +43,20 @@ class RoutingError(CedaError, ValueError):
 
 @dataclass(frozen=True)
 class SolverSettings:
-    """How hard the solver searches. ``time_limit_ms`` bounds every solve; ``search``
-    picks the budget (see the module docstring)."""
+    """How hard the solver searches: ``search`` and ``solution_limit`` are the work budget,
+    ``time_limit_ms`` the wall-clock failsafe (see the module docstring)."""
 
     search: str = "descent"
-    time_limit_ms: float = 50.0
+    solution_limit: int = 1000
+    time_limit_ms: float = 10_000.0
     first_solution: str = "PATH_CHEAPEST_ARC"
 
     def __post_init__(self) -> None:
         if self.search not in SEARCHES:
             raise RoutingError(f"search = {self.search!r} is unknown: choose one of {SEARCHES}")
+        sols = self.solution_limit
+        if isinstance(sols, bool) or not isinstance(sols, int) or sols < 1:
+            raise RoutingError(f"solution_limit = {sols!r} must be an integer >= 1")
         limit = self.time_limit_ms
         if isinstance(limit, bool) or not isinstance(limit, (int, float)) or not limit > 0:
             raise RoutingError(f"time_limit_ms = {limit!r} must be a number > 0")
@@ -70,12 +77,22 @@ class SolverSettings:
         meta = routing_enums_pb2.LocalSearchMetaheuristic
         if self.search == "first":
             params.solution_limit = 1
-        elif self.search == "descent":
-            params.local_search_metaheuristic = meta.GREEDY_DESCENT
         else:
-            params.local_search_metaheuristic = meta.GUIDED_LOCAL_SEARCH
-        params.time_limit.FromMicroseconds(max(1, round(self.time_limit_ms * 1000)))
+            params.solution_limit = self.solution_limit
+            params.local_search_metaheuristic = (
+                meta.GREEDY_DESCENT if self.search == "descent" else meta.GUIDED_LOCAL_SEARCH
+            )
+        failsafe = max(1, round(self.time_limit_ms * 1000))
+        params.time_limit.FromMicroseconds(failsafe)
+        # OR-Tools also bounds each neighbourhood's sub-search in wall time (100 ms by
+        # default): under load that would change the plan, so it gets the failsafe too
+        params.lns_time_limit.FromMicroseconds(failsafe)
         return params
+
+    @property
+    def solutions(self) -> int:
+        """The solution count at which the work budget stops the search."""
+        return 1 if self.search == "first" else self.solution_limit
 
 
 @dataclass(frozen=True)
@@ -135,7 +152,8 @@ class RoutingResult:
     """``routes[v]``: the patients (0-based, in visiting order) of vehicle v; ``arrival[v]``
     their planned arrival times in steps; ``dropped``: patients no route visits;
     ``feasible[v]``: whether vehicle v could even go straight to its end (if not, it got
-    no route); ``solve_s``: wall time of the solver call alone."""
+    no route); ``solve_s``: wall time of the solver call alone; ``failsafe``: the wall-clock
+    failsafe stopped the search (the plan, if any, then depends on timing)."""
 
     routes: list[list[int]]
     arrival: list[list[float]]
@@ -145,6 +163,7 @@ class RoutingResult:
     solve_s: float
     objective: int = 0
     status: str = ""  # OR-Tools' RoutingSearchStatus name, "" when no solve was needed
+    failsafe: bool = False
 
     @classmethod
     def empty(cls, vehicles: int, patients: int, feasible: list[bool]) -> RoutingResult:
@@ -157,11 +176,6 @@ class RoutingResult:
             found=True,
             solve_s=0.0,
         )
-
-    @property
-    def hit_limit(self) -> bool:
-        """Whether the time limit stopped the search (the plan may then vary with timing)."""
-        return self.status in TIMED_OUT
 
 
 def _scaled(values: np.ndarray, scale: float) -> np.ndarray:
@@ -239,6 +253,12 @@ def solve(problem: RoutingProblem, settings: SolverSettings | None = None) -> Ro
     solution = routing.SolveWithParameters(params)
     result.solve_s = time.perf_counter() - t0
     result.status = routing_enums_pb2.RoutingSearchStatus.Value.Name(routing.status())
+    # the status does not say which limit stopped the search (guided local search stopped
+    # by the clock reports success): the work budget stops at its solution count, never
+    # before the first solution; otherwise a solve as long as the failsafe counts as its
+    # (a natural end right at the limit too: counted, never missed)
+    budget = result.status != FAIL_TIMEOUT and solver.Solutions() >= settings.solutions
+    result.failsafe = not budget and result.solve_s >= settings.time_limit_ms / 1000.0
     if solution is None:
         result.found = False
         return result

@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
+from ceda import rng as crng
 from ceda.errors import CedaError
 
 if TYPE_CHECKING:
@@ -24,6 +25,29 @@ class Policy(Protocol):
         """Called after the environment reset (``worlds``: only these worlds restarted)."""
 
     def act(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray: ...
+
+
+# the policies' counter-based stream, apart from the world's own (ceda.rng: 1-4)
+STREAM_POLICY = 101
+
+
+def check_seed(seed: object) -> int:
+    """A policy's seed: an integer >= 0."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise CedaError(f"seed = {seed!r} must be an integer >= 0")
+    return int(seed)
+
+
+def episode_uniform(env: VecDroneDeliveryEnv, seed: int, shape: tuple[int, ...]) -> np.ndarray:
+    """A policy's random draws for this step: uniform floats in [0, 1) of shape
+    ``[B, *shape]``, a pure hash of each world's episode key (drawn from its episode seed),
+    its step, the policy's ``seed`` and the index (:mod:`ceda.rng`). A world's draws
+    therefore depend on its episode seed only, never on the batch, the world's position
+    in it or the worker that plays it; restarting a world restarts its stream."""
+    s = env.state
+    lead = (slice(None),) + (None,) * len(shape)
+    index = np.arange(int(np.prod(shape)), dtype=np.uint64).reshape(shape)
+    return crng.uniform(s.key[lead], s.t[lead], STREAM_POLICY, seed, index)
 
 
 _REGISTRY: dict[str, Callable[..., Policy]] = {}

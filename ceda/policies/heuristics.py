@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ceda.env.types import Action, PatientStatus
-from ceda.policies.base import register
+from ceda.policies.base import check_seed, episode_uniform, register
 
 if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
@@ -15,18 +15,21 @@ if TYPE_CHECKING:
 
 @register("random")
 class RandomPolicy:
-    """Uniform random actions from a seeded generator (a floor, not a baseline)."""
+    """Uniform random actions (a floor, not a baseline), drawn per world from its episode
+    seed and ``seed`` (:func:`~ceda.policies.base.episode_uniform`): an episode's record
+    depends on its seed only, whatever the batch or the workers."""
 
     name = "random"
 
     def __init__(self, seed: int = 0) -> None:
-        self._rng = np.random.default_rng(seed)
+        self.seed = check_seed(seed)
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         pass
 
     def act(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
-        return self._rng.integers(0, len(Action), size=obs.shape[:2], dtype=np.int64)
+        u = episode_uniform(env, self.seed, obs.shape[1:2])
+        return (u * len(Action)).astype(np.int64)
 
 
 def _moves_towards(env: VecDroneDeliveryEnv, target: np.ndarray) -> np.ndarray:
@@ -78,12 +81,13 @@ class NaiveNNPW:
 class RandomTargetsPolicy:
     """Uniform random legal target choices, held between events and flown by the shipped
     CEDA policy's executor (``ceda.agents.actions``): what that action space gives with
-    no learning at all, the floor the trained network is measured against."""
+    no learning at all, the floor the trained network is measured against. The choices are
+    drawn per world from its episode seed and ``seed``, as :class:`RandomPolicy`'s."""
 
     name = "random_targets"
 
     def __init__(self, seed: int = 0, decide_every: int = 25) -> None:
-        self._rng = np.random.default_rng(seed)
+        self.seed = check_seed(seed)
         self._every = decide_every
         self._space: Any = None
         self._clock: Any = None
@@ -101,5 +105,6 @@ class RandomTargetsPolicy:
         if self._space is None:
             self.reset(env)
         legal = self._space.legal(obs)
-        fresh = np.where(legal, self._rng.random(legal.shape), -1.0).argmax(-1)
+        u = episode_uniform(env, self.seed, legal.shape[1:])
+        fresh = np.where(legal, u, -1.0).argmax(-1)
         return self._space.to_moves(self._clock.hold(self._clock.due(legal), fresh), env)

@@ -44,8 +44,6 @@ if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
 
 SOLVERS = ("ortools", "pyvrp")
-# a solve stopped by its time limit before it found any plan (PyVRP's guard, OR-Tools' limit)
-TIMEOUTS = ("timeout", "ROUTING_FAIL_TIMEOUT")
 PRIZES = ("current", "expiry")
 
 
@@ -53,8 +51,8 @@ class RollingHorizonVRP:
     """Re-solves a VRP with time windows, priority drop penalties and a battery budget.
 
     ``replan_every``: steps between scheduled re-solves (events and hazard moves re-solve
-    at once); ``search`` / ``time_limit_ms``: the OR-Tools budget (:class:`SolverSettings`;
-    the default ``"descent"`` is deterministic, the limit only a guard); ``lateness``: cost
+    at once); ``search`` / ``solution_limit``: the OR-Tools work budget and
+    ``time_limit_ms`` its wall-clock failsafe (:class:`SolverSettings`); ``lateness``: cost
     per step of delay per unit of weight (serves heavy patients early; OR-Tools only);
     ``safety`` / ``margin``: the battery rule of the schedulers; ``clairvoyant``: read the
     pending roster (``oracle``); ``solver``: ``"ortools"`` or ``"pyvrp"``
@@ -65,14 +63,18 @@ class RollingHorizonVRP:
 
     A solve that fails (an exception, no solution) or times out keeps the previous plan
     and is counted (``stats()``: ``failed``, ``timeouts``, ``fallbacks``); never a crash.
+    Every firing of a wall-clock failsafe (OR-Tools or PyVRP, with or without a plan) is
+    counted per episode too (:meth:`episode_stats`): an episode with none is a function of
+    its seed alone, whatever the machine's load.
     """
 
     def __init__(
         self,
         clairvoyant: bool = False,
         replan_every: int = 10,
-        search: str = "descent",
-        time_limit_ms: float = 50.0,
+        search: str = SolverSettings.search,
+        solution_limit: int = SolverSettings.solution_limit,
+        time_limit_ms: float = SolverSettings.time_limit_ms,
         lateness: float = 1.0,
         safety: float = SAFETY,
         margin: float = MARGIN,
@@ -92,7 +94,9 @@ class RollingHorizonVRP:
             raise CedaError(f"solver = {solver!r} is unknown: choose one of {', '.join(SOLVERS)}")
         if prize not in PRIZES:
             raise CedaError(f"prize = {prize!r} is unknown: choose one of {', '.join(PRIZES)}")
-        self.settings = SolverSettings(search=search, time_limit_ms=time_limit_ms)
+        self.settings = SolverSettings(
+            search=search, solution_limit=solution_limit, time_limit_ms=time_limit_ms
+        )
         self.hgs = hgs or HGSSettings()
         self.solver = solver
         self.prize = prize
@@ -106,9 +110,12 @@ class RollingHorizonVRP:
         self.plan_times: list[float] = []  # seconds, one per re-plan (fields, model, solve)
         self.decisions = 0  # world-steps with an airborne drone
         self.failed = 0  # solves that raised or found no solution (the plan was kept)
-        self.timeouts = 0  # solves stopped by the time limit with no plan (the plan was kept)
+        self.timeouts = 0  # solves the failsafe stopped with no plan (the plan was kept)
         self.fallbacks = 0  # re-plans that kept the previous plan (failed + timeouts)
-        self.limit_hits = 0  # OR-Tools solves stopped by the time limit (timing-dependent)
+        self.limit_hits = 0  # solves the failsafe stopped with a plan (timing-dependent)
+        # per world, this episode: solver calls and failsafe firings (episode_stats)
+        self._episode_solves = np.zeros(0, dtype=np.int64)
+        self._episode_failsafe = np.zeros(0, dtype=np.int64)
         self._fields = FieldCache()
         # per world: the hazard map's steps field and the wait cells computed under it
         self._waits: dict[int, tuple[Any, dict[int, int]]] = {}
@@ -128,6 +135,8 @@ class RollingHorizonVRP:
             self._stamp = [None] * b
             self._hazards = [None] * b
             self._solved_at = np.zeros(b, dtype=np.int64)
+            self._episode_solves = np.zeros(b, dtype=np.int64)
+            self._episode_failsafe = np.zeros(b, dtype=np.int64)
             self._fields.forget()
             self._waits.clear()
             self.solve_times, self.plan_times = [], []
@@ -141,6 +150,7 @@ class RollingHorizonVRP:
             self._routes[w] = [[] for _ in range(n)]
             self._stamp[w] = None
             self._hazards[w] = None
+            self._episode_solves[w] = self._episode_failsafe[w] = 0
 
     def act(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
         s, cfg = env.state, env.cfg
@@ -179,6 +189,16 @@ class RollingHorizonVRP:
         """The current plan of a world: per drone, the roster indices still to serve."""
         return [list(r) for r in self._routes[world]]
 
+    def episode_stats(self, world: int) -> dict[str, int]:
+        """Counts of world ``world``'s episode so far (read before the world restarts):
+        ``planner_solves`` (solver calls) and ``planner_failsafe`` (solves a wall-clock
+        failsafe stopped: 0 in every benchmark, else the episode depended on timing).
+        Flat integers, so they can join the episode's SPEC §5 record."""
+        return {
+            "planner_solves": int(self._episode_solves[world]),
+            "planner_failsafe": int(self._episode_failsafe[world]),
+        }
+
     def stats(self) -> dict[str, Any]:
         """Solver cost since the last full reset: per solve and per decision (world-step)."""
         solves = np.asarray(self.solve_times, dtype=np.float64)
@@ -194,6 +214,7 @@ class RollingHorizonVRP:
             "timeouts": self.timeouts,
             "fallbacks": self.fallbacks,
             "limit_hits": self.limit_hits,
+            "failsafe": self.limit_hits + self.timeouts,
             "decisions": self.decisions,
             "solve_ms_mean": ms(solves, np.mean),
             "solve_ms_p95": ms(solves, lambda x: np.percentile(x, 95)),
@@ -202,6 +223,7 @@ class RollingHorizonVRP:
             "plan_ms_max": ms(plans, np.max),
             "plan_ms_per_decision": float(plans.sum()) * 1000.0 / max(self.decisions, 1),
             "search": self.settings.search,
+            "solution_limit": self.settings.solution_limit,
             "time_limit_ms": self.settings.time_limit_ms,
             "replan_every": self.replan_every,
         }
@@ -242,16 +264,19 @@ class RollingHorizonVRP:
             result = None
         if result is not None and result.solve_s > 0:
             self.solve_times.append(result.solve_s)  # every solver call, whatever it found
+            self._episode_solves[e] += 1
+        failsafe = result is not None and result.failsafe
+        self._episode_failsafe[e] += failsafe
         if result is None or not result.found:
             self.fallbacks += 1
-            if result is not None and result.status in TIMEOUTS:
+            if failsafe:
                 self.timeouts += 1
             else:
                 self.failed += 1
             self._routes[e] = previous
             self.plan_times.append(time.perf_counter() - t0)
             return
-        self.limit_hits += result.hit_limit
+        self.limit_hits += failsafe
         for k, d in enumerate(vehicles):
             self._routes[e][d] = [int(patients[j]) for j in result.routes[k]]
         self.plan_times.append(time.perf_counter() - t0)
