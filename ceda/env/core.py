@@ -595,12 +595,12 @@ class VecDroneDeliveryEnv:
         """Survival ``S = 1/(1+exp(a·t_elapsed − b))``; weights only escalate (SPEC §1)."""
         s = self.state
         r = s.roster
-        x = (s.t[:, None] - r.spawn_step).astype(np.float64)
-        np.multiply(r.decay_a, x, out=x)
-        np.subtract(x, r.decay_b, out=x)
-        surv = logistic(x)  # np.exp's SIMD kernels round differently on AVX-512
+        elapsed = (s.t[:, None] - r.spawn_step)[alive].astype(np.float64)
+        surv = s.survival.copy()
+        # np.exp's SIMD kernels round differently on AVX-512: ceda.numerics is CPU-exact
+        surv[alive] = logistic(r.decay_a[alive] * elapsed - r.decay_b[alive])
         level = np.where(surv < r.theta_critical, 3, np.where(surv < r.theta_serious, 2, 1))
-        s.survival = np.where(alive, surv, s.survival)
+        s.survival = surv
         s.weight = np.where(alive, np.maximum(s.weight, level), s.weight)
         current = s.weight * s.timer / self.cfg.t_max
         s.value = np.where(alive, np.minimum(s.value, current), s.value)
