@@ -119,7 +119,7 @@ def stale_reason(path: Path, job: Job) -> str | None:
         return None
     data = read_job(path)
     if data is None:
-        return "unreadable"
+        return "unreadable, or an older format"
     return why_stale(data.get("spec") or {}, job.spec)
 
 
