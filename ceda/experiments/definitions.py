@@ -154,7 +154,9 @@ def checkpoint_ref(label: str, slug: str, spec: str, **kw: Any) -> PolicyRef:
     return PolicyRef(label, slug, spec, digest=digest, learned=digest is not None, **kw)
 
 
-def episodes_spec(cfg: EnvConfig, ref: PolicyRef, first: int, stop: int, num_envs: int) -> dict:
+def episodes_spec(
+    cfg: EnvConfig, ref: PolicyRef, first: int, stop: int, num_envs: int
+) -> dict[str, Any]:
     """The spec of episodes ``first .. stop - 1`` of ``ref`` on ``cfg`` (see
     :func:`ceda.experiments.jobs.episodes_job`), with the code that makes them."""
     from ceda.experiments.identity import code_identity

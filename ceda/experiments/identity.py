@@ -153,6 +153,7 @@ def closure(roots: tuple[str, ...], package: Path) -> tuple[dict[str, str], froz
     return dict(sorted(files.items())), frozenset(libraries)
 
 
+@functools.cache
 def world_roots(package: Path) -> tuple[str, ...]:
     """Every module of :data:`WORLD_PACKAGES`, and :data:`WORLD_MODULES`."""
     out = list(WORLD_MODULES)
@@ -193,7 +194,7 @@ def code_identity(policy: str, kind: str = "episodes") -> dict[str, Any]:
         "ceda": ceda.__version__,
         "python": f"{sys.version_info.major}.{sys.version_info.minor}",
         "libraries": {lib: library_version(lib) for lib in RESULT_LIBRARIES if lib in libraries},
-        "modules": files,
+        "modules": dict(files),  # a copy: specs must not share a mutable cached dict
     }
 
 
