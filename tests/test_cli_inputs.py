@@ -146,6 +146,29 @@ def test_resume_without_a_readable_config_json_says_so(files, no_work, config, m
     refused(["train-set", "--out", "run", "--resume"], "cannot resume", message)
 
 
+@pytest.mark.parametrize(
+    ("args", "dropped"),
+    [
+        (["--seed", "3"], "--seed"),
+        (["--worlds", "v2", "--num-envs", "4"], "--num-envs, --worlds"),
+        (["--init", "text.pt"], "--init"),
+        (["--calm-stages"], "--calm-stages"),
+    ],
+)
+def test_resume_refuses_what_only_starts_a_run(files, no_work, args, dropped):
+    """--resume keeps the saved config: an option it would ignore is refused instead."""
+    refused(["train-set", "--out", "run", "--resume", *args], f"drop {dropped} (only --rounds")
+
+
+@pytest.mark.parametrize(
+    ("option", "name"), [("--gif", "a.mp4"), ("--gif", "anim"), ("--mp4", "a.gif")]
+)
+def test_an_animation_named_for_another_format_is_refused(files, no_work, option, name):
+    # the encoder goes by the suffix: refused before the episode is recorded
+    refused(["replay", option, name], f"{option} '{name}' must end in {option.replace('--', '.')}")
+    unchanged(files)
+
+
 @pytest.mark.parametrize("command", [["config"], ["replay"]])
 def test_a_yaml_of_just_env_is_refused(files, no_work, command):
     refused([*command, "--config", "env.yaml"], "'env.yaml'", "'env:' must hold a mapping", "None")

@@ -33,23 +33,11 @@ def _rows(path: Path) -> list[dict[str, str]]:
 
 
 def _train_set(out: Path, *args: str) -> list[str]:
-    # tiny: 1 episode a round, 1 validation episode per scenario, at the end only
-    return [
-        sys.executable,
-        "-m",
-        "ceda.cli.main",
-        "train-set",
-        "--out",
-        str(out),
-        "--num-envs",
-        str(NUM_ENVS),
-        "--eval-episodes",
-        "1",
-        "--eval-every",
-        "1000",
-        "--quiet",
-        *args,
-    ]
+    return [sys.executable, "-m", "ceda.cli.main", "train-set", "--out", str(out), *args]
+
+
+# tiny: 1 episode a round, 1 validation episode per scenario, at the end only
+TINY = ("--num-envs", str(NUM_ENVS), "--eval-episodes", "1", "--eval-every", "1000", "--quiet")
 
 
 def _kill_after_a_checkpoint_with_rows_past_it(proc: subprocess.Popen, out: Path) -> dict:
@@ -79,7 +67,7 @@ def test_kill_9_then_resume_neither_loses_the_checkpoint_nor_repeats_rounds(tmp_
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     # a checkpoint at the end of the first round 2.4 s after the last (the wall-time rule),
     # a few rounds apart
-    first = _train_set(out, "--rounds", "40", "--checkpoint-minutes", "0.04")
+    first = _train_set(out, *TINY, "--rounds", "40", "--checkpoint-minutes", "0.04")
     proc = subprocess.Popen(first, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         ck = _kill_after_a_checkpoint_with_rows_past_it(proc, out)
@@ -96,7 +84,7 @@ def test_kill_9_then_resume_neither_loses_the_checkpoint_nor_repeats_rounds(tmp_
 
     rounds = ck["rounds_done"] + 2
     resumed = subprocess.run(
-        _train_set(out, "--resume", "--rounds", str(rounds)),
+        _train_set(out, "--resume", "--quiet", "--rounds", str(rounds)),
         env=env,
         capture_output=True,
         text=True,

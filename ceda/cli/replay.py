@@ -80,6 +80,10 @@ def replay_cmd(
         # every output path is checked before the episode is recorded, not when written
         for path, option in ((out, "--out"), (gif, "--gif"), (mp4, "--mp4")):
             check_output_file(path, option)
+            # the encoder is chosen by the suffix: a GIF named x.mp4 would be written as MP4
+            suffix = option.removeprefix("--")
+            if path is not None and option != "--out" and path.suffix.lower() != f".{suffix}":
+                raise CedaError(f"{option} {str(path)!r} must end in .{suffix}")
         check_output_file(save_trace, "--save-trace")
         if save_trace is not None and compare is not None:
             check_output_file(_compare_path(save_trace), "--save-trace (its --compare twin)")

@@ -16,6 +16,20 @@ def register(app: typer.Typer) -> None:
     app.command("train-set")(train_set_cmd)
 
 
+# the options that only a new run reads (a resumed run keeps its saved config)
+_FRESH_ONLY = (
+    "num_envs",
+    "seed",
+    "worlds",
+    "init",
+    "eps_start",
+    "eval_episodes",
+    "eval_every",
+    "calm_stages",
+    "home_waits",
+)
+
+
 def train_set_cmd(
     out: Annotated[Path, typer.Option(help="Run folder (config, CSV logs, checkpoints).")],
     rounds: Annotated[int, typer.Option(help="World draws, --num-envs episodes each.")] = 400,
@@ -59,6 +73,8 @@ def train_set_cmd(
     quiet: Annotated[bool, typer.Option(help="No per-round line.")] = False,
 ) -> None:
     """Train the token-set CEDA (any M and N, positioning choices) over a world distribution."""
+    opts = dict(locals())  # the options as given, before any other local is bound
+    import inspect
     import json
 
     from ceda.agents.set_train import SetTrainConfig, train_set
@@ -69,6 +85,20 @@ def train_set_cmd(
         # the run folder is checked before anything is made or trained
         check_output_dir(out, "--out")
         if resume:
+            # what only starts a run would be ignored by --resume: refuse it (a value equal
+            # to the default cannot be told from none, and passes)
+            defaults = inspect.signature(train_set_cmd).parameters
+            given = [
+                "--" + name.replace("_", "-")
+                for name in _FRESH_ONLY
+                if opts[name] != defaults[name].default
+            ]
+            if given:
+                raise CedaError(
+                    "--resume continues the run with its saved config: drop "
+                    f"{', '.join(given)} (only --rounds, --minutes and --checkpoint-minutes "
+                    "apply)"
+                )
             if not (out / "checkpoint.pt").is_file():
                 raise CedaError(f"cannot resume: {str(out / 'checkpoint.pt')!r} does not exist")
             saved_at = out / "config.json"
