@@ -92,6 +92,8 @@ def check_checkpoint_file(path: Path, option: str) -> None:
     """A checkpoint to read: a file ``torch.save`` wrote (a zip archive). Checked here so a
     text or foreign file is named as such, not by the unpickler's bare byte value ('101');
     a damaged zip is left to the loader, which says it is truncated or corrupted."""
+    if not path.exists():  # the words `ceda reproduce` has always used
+        raise CedaError(f"{option} {str(path)!r}: no such checkpoint file")
     check_input_file(path, option)
     with path.open("rb") as fh:
         magic = fh.read(4)
