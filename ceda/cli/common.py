@@ -1,5 +1,6 @@
 """What the ``ceda`` subcommands share: the config options, the env-config builder, the
-one-line error exit and a JSON-safe copy.
+checks of input and output paths (made before any work starts), the one-line error exit
+and a JSON-safe copy.
 
 It imports nothing from the command modules, so ``main`` (which registers them) and
 ``fly``, ``replay``, ``reproduce`` all import it without a circle.
@@ -7,7 +8,6 @@ It imports nothing from the command modules, so ``main`` (which registers them) 
 
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 from typing import Annotated, NoReturn
@@ -108,13 +108,6 @@ def check_policy_spec(spec: str, option: str) -> None:
 
     if spec not in SHIPPED and is_checkpoint(spec):
         check_checkpoint_file(Path(spec), option)
-
-
-def check_finite(value: float | None, option: str, what: str) -> None:
-    """NaN and infinity pass typer's range checks (every comparison with NaN is false):
-    name them here, with what is allowed."""
-    if value is not None and not math.isfinite(value):
-        raise CedaError(f"{option} {value} is not a number: {what}")
 
 
 def fail(exc: Exception, code: int = 2) -> NoReturn:

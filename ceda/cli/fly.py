@@ -196,12 +196,7 @@ def fly_cmd(
 
 def _setup(o: dict[str, Any]) -> dict[str, Any]:
     """Check the options and build the world, the flight config, the policy, the backend."""
-    from ceda.cli.common import (
-        build_env_config,
-        check_finite,
-        check_output_dir,
-        check_policy_spec,
-    )
+    from ceda.cli.common import build_env_config, check_output_dir, check_policy_spec
     from ceda.errors import CedaError
     from ceda.flight.backends import BACKENDS, KinematicBackend
     from ceda.flight.conditions import SWEEP, parse_condition
@@ -218,9 +213,8 @@ def _setup(o: dict[str, Any]) -> dict[str, Any]:
     check_output_dir(o["figures"], "--figures")
     check_policy_spec(o["policy"], "--policy")
     tol = o["sync_tolerance"]
-    check_finite(tol, "--sync-tolerance", "give the lag in metres, >= 0")
-    if tol is not None and tol < 0:
-        raise CedaError(f"--sync-tolerance {tol} must be >= 0 (metres)")
+    if tol is not None and not (math.isfinite(tol) and tol >= 0):  # NaN passes a min=
+        raise CedaError(f"--sync-tolerance {tol} must be a finite number >= 0 (metres)")
     if o["sweep"]:
         if o["condition"]:
             raise CedaError(f"--sweep flies {', '.join(SWEEP)}: drop --condition {o['condition']}")
