@@ -204,14 +204,14 @@ def evaluate_cmd(
     # None: not given (the suite's defaults are 1 and 25), so that giving one without
     # --suite can be refused instead of ignored
     workers: Annotated[
-        int | None, typer.Option(min=1, help="With --suite: parallel jobs [default: 1].")
+        int | None, typer.Option(min=1, help="With --suite: parallel jobs (default 1).")
     ] = None,
     cache: Annotated[
         Path | None,
         typer.Option(help="With --suite: job cache folder (default: beside --json)."),
     ] = None,
     chunk: Annotated[
-        int | None, typer.Option(min=1, help="With --suite: episodes per job [default: 25].")
+        int | None, typer.Option(min=1, help="With --suite: episodes per job (default 25).")
     ] = None,
 ) -> None:
     """Run seeded episodes of one or more policies; print SPEC §5 metrics with 95% CIs.

@@ -53,8 +53,8 @@ def train_set_cmd(
         float | None,
         typer.Option(
             help="Also checkpoint after the first round this long after the last checkpoint "
-            "(wall minutes; a kill loses at most about this much) [default: 2, or the run's "
-            "with --resume]."
+            "(wall minutes; a kill loses about this much at most; default 2, or the run's "
+            "with --resume)."
         ),
     ] = None,
     calm_stages: Annotated[
