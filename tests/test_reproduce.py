@@ -197,6 +197,7 @@ def test_rerun_computes_only_missing_jobs(quick_report, tiny_run):
     log = last_run(quick_report)
     assert sorted(log["computed"]) == sorted(gone)
     assert len(log["cached"]) == total - len(gone)
+    assert f"done: jobs computed {len(gone)}, reused {total - len(gone)}," in result.output
 
 
 def test_interrupted_run_resumes_with_the_unfinished_jobs(tmp_path):

@@ -204,8 +204,8 @@ def reproduce_cmd(
         fail(exc)
     log = result.log
     typer.echo(
-        f"done: {len(log.computed)} jobs computed, {len(log.cached)} from the cache, "
-        f"{log.wall_s:.1f} s ({result.backend}); report {out / 'report.md'}"
+        f"done: jobs {log.summary()}, {log.wall_s:.1f} s ({result.backend}); "
+        f"report {out / 'report.md'}"
     )
 
 
