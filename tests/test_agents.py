@@ -273,6 +273,12 @@ def test_checkpoint_errors_say_what_is_wrong(tmp_path):
         load_checkpoint(evil)
     with pytest.raises(CheckpointError, match="does not exist"):
         load_checkpoint(tmp_path / "none.pt")
+    with pytest.raises(CheckpointError, match="is a folder, not a file"):
+        load_checkpoint(tmp_path / "run")
+    text = tmp_path / "notes.pt"
+    text.write_text("e1")  # the unpickler would report just the byte 'e': 101
+    with pytest.raises(CheckpointError, match=r"is not a checkpoint \(not a file torch.save"):
+        load_checkpoint(text)
 
 
 def _signal_world(p_fail: float) -> tuple[VecDroneDeliveryEnv, EnvConfig]:

@@ -78,8 +78,15 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Load and validate the envelope; raise :class:`CheckpointError` with the reason."""
     p = Path(path)
+    if p.is_dir():
+        raise CheckpointError(f"checkpoint {str(p)!r} is a folder, not a file")
     if not p.is_file():
         raise CheckpointError(f"checkpoint {str(p)!r} does not exist")
+    with p.open("rb") as fh:
+        if fh.read(4) != b"PK\x03\x04":  # torch.save writes a zip; else the unpickler says '101'
+            raise CheckpointError(
+                f"checkpoint {str(p)!r} is not a checkpoint (not a file torch.save wrote)"
+            )
     try:
         data = torch.load(p, map_location="cpu", weights_only=True)
     except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError) as exc:
