@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import io
 import json
 import math
 import platform
@@ -14,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ceda.config import EnvConfig, write_text_atomic
+from ceda.config import EnvConfig, write_bytes_atomic, write_text_atomic
 from ceda.flight.backends import FlightBackend
 from ceda.flight.conditions import Condition
 from ceda.flight.coordinator import Coordinator, EpisodeLog, FlightConfig
@@ -243,9 +244,17 @@ def write_trajectories(path: Path, results: Mapping[str, Sequence[EpisodeLog]]) 
         for k, log in enumerate(logs):
             for key, arr in log.arrays().items():
                 arrays[f"{name}/{k}/{key}"] = arr
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
+    write_bytes_atomic(path, buf.getvalue())
     return path
+
+
+def _save_figure(fig: Any, path: Path) -> None:
+    """PNG written atomically: an interrupted run never leaves a torn figure."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    write_bytes_atomic(path, buf.getvalue())
 
 
 def tracking_bounds(
@@ -340,7 +349,7 @@ def plot_trajectories(
     fig.suptitle("Actual (solid) vs intended (dashed) paths\nsquares: landing zones", fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    _save_figure(fig, path)
     plt.close(fig)
     return path
 
@@ -372,7 +381,7 @@ def plot_tracking(
         ax.axis("off")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    _save_figure(fig, path)
     plt.close(fig)
     return path
 
@@ -416,7 +425,7 @@ def plot_conditions(results: Mapping[str, Sequence[EpisodeLog]], path: Path) -> 
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    _save_figure(fig, path)
     plt.close(fig)
     return path
 
