@@ -12,7 +12,7 @@ the problem only, whatever else the machine runs:
 * ``"first"``: the first solution only (``PATH_CHEAPEST_ARC``);
 * ``"descent"`` (default): the first solution improved by greedy local search until no move
   improves it, or until ``solution_limit`` solutions (a cap the planners' problems never
-  reach: at most 47 on the 20 000 solves measured in ``docs/baselines.md``);
+  reach: at most 56 in 16 598 solves measured in ``docs/baselines.md``);
 * ``"gls"``: guided local search, which never stops by itself: ``solution_limit`` ends it.
 
 ``time_limit_ms`` is a failsafe only: seconds, far above any measured solve; a solve it
