@@ -82,7 +82,9 @@ def test_records_are_the_same_idle_and_under_load():
 def test_every_episode_counts_its_solves_and_failsafe_stops(name):
     cfg = EnvConfig.scenario("golden_hour", horizon=60)
     policy = make_policy(name)
-    run_episodes(policy, cfg, 1, seed=0, num_envs=1)
+    (record,) = run_episodes(policy, cfg, 1, seed=0, num_envs=1)
     counts = policy.episode_stats(0)
     assert counts == {"planner_solves": policy.stats()["solves"], "planner_failsafe": 0}
     assert counts["planner_solves"] > 0
+    # the record says whether the episode depended on the clock
+    assert record["planner_failsafe"] == 0 and record["planner_solves"] == counts["planner_solves"]

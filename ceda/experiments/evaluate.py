@@ -37,15 +37,20 @@ def run_episodes(
     next_episode = b
     records: dict[int, dict[str, Any]] = {}
     obs = env.observations
+    # a planner's own per-episode counts (solves, wall-clock failsafes) join its records
+    episode_stats = getattr(policy, "episode_stats", None)
     while len(records) < episodes:
         res = env.step(policy.act(obs, env))
         obs = res.obs
         finished = [int(w) for w in np.flatnonzero(res.info["episode_done"])]
         restart_worlds, restart_seeds = [], []
         for w in finished:
-            records[episode_of[w]] = res.info["metrics"][w]
+            record = res.info["metrics"][w]
+            if episode_stats is not None:
+                record = {**record, **episode_stats(w)}
+            records[episode_of[w]] = record
             if on_episode is not None:
-                on_episode(episode_of[w], res.info["metrics"][w])
+                on_episode(episode_of[w], record)
             if next_episode < episodes:
                 episode_of[w] = next_episode
                 restart_worlds.append(w)
