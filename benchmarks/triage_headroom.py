@@ -25,6 +25,13 @@ import numpy as np
 from ceda.config import write_text_atomic
 
 
+def cached_records(path: Path) -> list[dict[str, Any]]:
+    """A cache file's episode records: a job file (``{"result": {"records": …}}``) or, as
+    files written before 2026-12-22 are, the bare list."""
+    data = json.loads(path.read_text())
+    return data if isinstance(data, list) else data["result"]["records"]
+
+
 def profile(recs: list[dict[str, Any]]) -> dict[str, float]:
     out: dict[str, float] = {}
     for k in (1, 2, 3):
@@ -55,7 +62,7 @@ def main() -> None:
         ):
             f = Path(a.cache) / f"{part}__{sc}__{a.policy}__centralized__{abl}.json"
             if f.is_file():
-                rows[sc][label] = profile(json.loads(f.read_text()))
+                rows[sc][label] = profile(cached_records(f))
     print("| scenario | policy | served W1 | served W2 | served W3 | η | U | η − U |")
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     for sc, by in rows.items():
