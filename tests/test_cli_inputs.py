@@ -348,3 +348,15 @@ def test_a_good_output_path_still_works(files):
     )
     assert result.exit_code == 0, result.output
     assert json.loads((files / "adir" / "e.json").read_text())["policy"] == "smart_edf"
+
+
+def test_a_policy_folder_or_unknown_name_is_named_as_such(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "best.pt").write_bytes(b"")
+    refused(
+        ["evaluate", "--policy", "run"],
+        "'run' is a folder, not a checkpoint file (a run folder: name run/best.pt)",
+    )
+    # the shipped networks are among the names offered
+    refused(["evaluate", "--policy", "nosuch"], "choose one of ceda, ceda-targets, ceda-paper,")

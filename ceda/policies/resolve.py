@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ceda.config import EnvConfig
 from ceda.errors import CedaError
-from ceda.policies.base import Policy, make_policy
+from ceda.policies.base import Policy, available, make_policy
 
 # trained policies that ship with the package (docs/model-card.md)
 SHIPPED = {
@@ -58,6 +58,20 @@ def resolve_policy(
         if ablate or execution != "centralized":
             raise CedaError(
                 f"--execution/--ablate apply to the learned policy only, not to {spec!r}"
+            )
+        if Path(spec).is_dir():
+            raise CedaError(
+                f"policy {spec!r} is a folder, not a checkpoint file"
+                + (
+                    f" (a run folder: name {spec.rstrip('/')}/best.pt)"
+                    if (Path(spec) / "best.pt").is_file()
+                    else ""
+                )
+            )
+        if spec not in available():
+            raise CedaError(
+                f"policy {spec!r} is unknown: choose one of {', '.join([*SHIPPED, *available()])}"
+                ", or a checkpoint path (.pt)"
             )
         return make_policy(spec)
     from ceda.agents.policy import EXECUTIONS, CedaPolicy
