@@ -69,9 +69,9 @@ def main() -> None:
     solve = json.loads((RESULTS / "solve_times_paper.json").read_text())["results"]
     print(
         "| scenario | planner | η (replay) | solves | mean solve ms | p95 solve ms | max solve ms "
-        "| planning ms per decision | fallbacks |"
+        "| planning ms per decision | fallbacks | failsafe |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for sc in PAPER_SCENARIOS:
         for n in ("vrp", "pyvrp", "oracle"):
             st = solve[sc][n]
@@ -79,7 +79,7 @@ def main() -> None:
                 f"| {sc} | {n} | {st['eta_mean']:.3f} | {st['solves']} | "
                 f"{st['solve_ms_mean']:.2f} | {st['solve_ms_p95']:.2f} | "
                 f"{st['solve_ms_max']:.1f} | {st['plan_ms_per_decision']:.2f} | "
-                f"{st['fallbacks']} |"
+                f"{st['fallbacks']} | {st.get('failsafe', '')} |"
             )
 
 

@@ -86,8 +86,8 @@ def planners_table() -> list[str]:
     """``vrp`` against ``pyvrp`` (and the oracle) on both suites: η and solve times."""
     lines = [
         "| suite | scenario | planner | η (evaluate, ± 95 % CI) | solves | mean ms | p95 ms "
-        "| max ms | fallbacks |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|",
+        "| max ms | fallbacks | failsafe |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for suite in ("paper", "hard"):
         doc = load(f"suite_{suite}.json")
@@ -99,11 +99,12 @@ def planners_table() -> list[str]:
                 t = times.get(s, {}).get(name)
                 eta = ci(doc["results"][s][name]["summary"]["eta"])
                 if t is None:
-                    lines.append(f"| {suite} | {s} | {name} | {eta} | | | | | |")
+                    lines.append(f"| {suite} | {s} | {name} | {eta} | | | | | | |")
                     continue
                 lines.append(
                     f"| {suite} | {s} | {name} | {eta} | {t['solves']} | {t['solve_ms_mean']:.1f} "
-                    f"| {t['solve_ms_p95']:.1f} | {t['solve_ms_max']:.0f} | {t['fallbacks']} |"
+                    f"| {t['solve_ms_p95']:.1f} | {t['solve_ms_max']:.0f} | {t['fallbacks']} "
+                    f"| {t.get('failsafe', '')} |"
                 )
     return lines
 
