@@ -19,7 +19,6 @@ STREAM_SIGNAL = 1
 STREAM_WIND = 2
 STREAM_HAZARD = 3
 STREAM_MESSAGE = 4
-STREAM_POLICY = 101  # policies' own draws (ceda.policies.base.episode_uniform)
 
 
 def _mix(z: np.ndarray) -> np.ndarray:

@@ -27,6 +27,10 @@ class Policy(Protocol):
     def act(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray: ...
 
 
+# the policies' counter-based stream, apart from the world's own (ceda.rng: 1-4)
+STREAM_POLICY = 101
+
+
 def check_seed(seed: object) -> int:
     """A policy's seed: an integer >= 0."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -43,7 +47,7 @@ def episode_uniform(env: VecDroneDeliveryEnv, seed: int, shape: tuple[int, ...])
     s = env.state
     lead = (slice(None),) + (None,) * len(shape)
     index = np.arange(int(np.prod(shape)), dtype=np.uint64).reshape(shape)
-    return crng.uniform(s.key[lead], s.t[lead], crng.STREAM_POLICY, seed, index)
+    return crng.uniform(s.key[lead], s.t[lead], STREAM_POLICY, seed, index)
 
 
 _REGISTRY: dict[str, Callable[..., Policy]] = {}
