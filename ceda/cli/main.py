@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 import typer
@@ -220,8 +220,6 @@ def evaluate_cmd(
     ``--suite`` runs them on every scenario of a suite (resumable: finished jobs are
     cached) and prints one η table with the oracle's margin over the best online policy.
     """
-    import json
-
     from rich.progress import Progress
 
     from ceda.cli.tables import comparison_table, metric_table, print_table
@@ -299,24 +297,20 @@ def evaluate_cmd(
     else:
         print_table(comparison_table({n: r["summary"] for n, r in results.items()}, title=title))
     if json_out is not None:
-        if len(names) == 1:
-            payload = {
-                "policy": names[0],
-                "scenario": scenario,
-                "config": cfg.to_dict(),
-                "seed": seed,
-                **results[names[0]],
-            }
-        else:
-            payload = {
-                "policies": names,
-                "scenario": scenario,
-                "config": cfg.to_dict(),
-                "seed": seed,
-                "results": results,
-            }
-        write_text_atomic(json_out, json.dumps(json_clean(payload), indent=1, allow_nan=False))
+        _write_results(json_out, names, scenario, cfg, seed, results)
         typer.echo(f"wrote {json_out}")
+
+
+def _write_results(
+    path: Path, names: list[str], scenario: str, cfg: Any, seed: int, results: dict[str, dict]
+) -> None:
+    """``evaluate --json``: one policy's records flat, several policies' under ``results``."""
+    head = {"scenario": scenario, "config": cfg.to_dict(), "seed": seed}
+    if len(names) == 1:
+        payload = {"policy": names[0], **head, **results[names[0]]}
+    else:
+        payload = {"policies": names, **head, "results": results}
+    write_text_atomic(path, json.dumps(json_clean(payload), indent=1, allow_nan=False))
 
 
 @app.command("train")

@@ -3,12 +3,79 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from ceda.cli.common import check_checkpoint_file, check_output_dir, fail
 from ceda.errors import CedaError
+
+
+def _resumed_config(opts: dict[str, Any]) -> Any:
+    """The saved config of the run in ``--out``, with what a resume may change."""
+    import inspect
+    import json
+
+    from ceda.agents.set_train import SetTrainConfig
+    from ceda.config import from_dict
+
+    out, rounds, minutes = opts["out"], opts["rounds"], opts["minutes"]
+    checkpoint_minutes = opts["checkpoint_minutes"]
+    # what only starts a run would be ignored by --resume: refuse it (a value equal
+    # to the default cannot be told from none, and passes)
+    defaults = inspect.signature(train_set_cmd).parameters
+    given = [
+        "--" + name.replace("_", "-")
+        for name in _FRESH_ONLY
+        if opts[name] != defaults[name].default
+    ]
+    if given:
+        raise CedaError(
+            "--resume continues the run with its saved config: drop "
+            f"{', '.join(given)} (only --rounds, --minutes and --checkpoint-minutes "
+            "apply)"
+        )
+    if not (out / "checkpoint.pt").is_file():
+        raise CedaError(f"cannot resume: {str(out / 'checkpoint.pt')!r} does not exist")
+    saved_at = out / "config.json"
+    if not saved_at.is_file():
+        raise CedaError(f"cannot resume: {str(saved_at)!r} (the run's config) does not exist")
+    try:
+        data = json.loads(saved_at.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CedaError(f"cannot resume: {str(saved_at)!r} is not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise CedaError(f"cannot resume: {str(saved_at)!r} does not hold a config")
+    # the saved config whole (its world distribution and reward included), with
+    # what a resume may change set before it is checked (so a run saved with the
+    # "minutes": NaN of old versions resumes with --minutes)
+    data |= {"rounds": rounds, "minutes": minutes}
+    if checkpoint_minutes is not None:
+        data["checkpoint_minutes"] = checkpoint_minutes
+    return from_dict(SetTrainConfig, data)
+
+
+def _fresh_config(opts: dict[str, Any]) -> Any:
+    """A new run's config from the options (the world distribution named by --worlds)."""
+    from ceda.agents.set_train import SetTrainConfig
+    from ceda.agents.worlds import DISTRIBUTIONS
+
+    out, worlds, init = opts["out"], opts["worlds"], opts["init"]
+    checkpoint_minutes = opts["checkpoint_minutes"]
+    if (out / "checkpoint.pt").exists():
+        raise CedaError(f"{str(out)!r} already holds a run: pass --resume to continue it")
+    if worlds not in DISTRIBUTIONS:
+        raise CedaError(f"--worlds {worlds!r} is unknown: choose one of {', '.join(DISTRIBUTIONS)}")
+    if init is not None:
+        check_checkpoint_file(init, "--init")
+    extra = {} if checkpoint_minutes is None else {"checkpoint_minutes": checkpoint_minutes}
+    same = ("rounds", "minutes", "num_envs", "seed", "eps_start", "eval_episodes", "eval_every")
+    return SetTrainConfig(
+        **{k: opts[k] for k in (*same, "calm_stages", "home_waits")},
+        distribution=DISTRIBUTIONS[worlds],
+        init="" if init is None else str(init),
+        **extra,
+    )
 
 
 def register(app: typer.Typer) -> None:
@@ -74,77 +141,12 @@ def train_set_cmd(
 ) -> None:
     """Train the token-set CEDA (any M and N, positioning choices) over a world distribution."""
     opts = dict(locals())  # the options as given, before any other local is bound
-    import inspect
-    import json
-
-    from ceda.agents.set_train import SetTrainConfig, train_set
-    from ceda.agents.worlds import DISTRIBUTIONS
-    from ceda.config import from_dict
+    from ceda.agents.set_train import train_set
 
     try:
         # the run folder is checked before anything is made or trained
         check_output_dir(out, "--out")
-        if resume:
-            # what only starts a run would be ignored by --resume: refuse it (a value equal
-            # to the default cannot be told from none, and passes)
-            defaults = inspect.signature(train_set_cmd).parameters
-            given = [
-                "--" + name.replace("_", "-")
-                for name in _FRESH_ONLY
-                if opts[name] != defaults[name].default
-            ]
-            if given:
-                raise CedaError(
-                    "--resume continues the run with its saved config: drop "
-                    f"{', '.join(given)} (only --rounds, --minutes and --checkpoint-minutes "
-                    "apply)"
-                )
-            if not (out / "checkpoint.pt").is_file():
-                raise CedaError(f"cannot resume: {str(out / 'checkpoint.pt')!r} does not exist")
-            saved_at = out / "config.json"
-            if not saved_at.is_file():
-                raise CedaError(
-                    f"cannot resume: {str(saved_at)!r} (the run's config) does not exist"
-                )
-            try:
-                data = json.loads(saved_at.read_text())
-            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                raise CedaError(
-                    f"cannot resume: {str(saved_at)!r} is not valid JSON: {exc}"
-                ) from None
-            if not isinstance(data, dict):
-                raise CedaError(f"cannot resume: {str(saved_at)!r} does not hold a config")
-            # the saved config whole (its world distribution and reward included), with
-            # what a resume may change set before it is checked (so a run saved with the
-            # "minutes": NaN of old versions resumes with --minutes)
-            data |= {"rounds": rounds, "minutes": minutes}
-            if checkpoint_minutes is not None:
-                data["checkpoint_minutes"] = checkpoint_minutes
-            cfg = from_dict(SetTrainConfig, data)
-        else:
-            if (out / "checkpoint.pt").exists():
-                raise CedaError(f"{str(out)!r} already holds a run: pass --resume to continue it")
-            if worlds not in DISTRIBUTIONS:
-                raise CedaError(
-                    f"--worlds {worlds!r} is unknown: choose one of {', '.join(DISTRIBUTIONS)}"
-                )
-            if init is not None:
-                check_checkpoint_file(init, "--init")
-            extra = {} if checkpoint_minutes is None else {"checkpoint_minutes": checkpoint_minutes}
-            cfg = SetTrainConfig(
-                rounds=rounds,
-                minutes=minutes,
-                num_envs=num_envs,
-                seed=seed,
-                distribution=DISTRIBUTIONS[worlds],
-                init="" if init is None else str(init),
-                eps_start=eps_start,
-                eval_episodes=eval_episodes,
-                eval_every=eval_every,
-                calm_stages=calm_stages,
-                home_waits=home_waits,
-                **extra,
-            )
+        cfg = _resumed_config(opts) if resume else _fresh_config(opts)
         c = train_set(cfg, out, resume=resume, quiet=quiet)
     except KeyboardInterrupt:
         if (out / "checkpoint.pt").is_file():
