@@ -7,6 +7,7 @@ addition switched back to the paper's choice. Results go to
 ``docs/results/ablation_small.json``; ``docs/training.md`` quotes them.
 
     python benchmarks/ablation_small.py [--episodes 250] [--seeds 0 1] [--only NAME ...]
+    python benchmarks/ablation_small.py --only random   # re-measure the random floor alone
 """
 
 from __future__ import annotations
@@ -79,6 +80,7 @@ def main() -> None:
     base = load_preset("paper", scenario="small")
     rnd = summarize(run_episodes(make_policy("random"), base.env, 20, seed=0))
     results["random"] = {k: rnd[k]["mean"] for k in KEYS}
+    write_text_atomic(out, json.dumps(results, indent=1))  # `--only random`: the floor alone
     for name, (preset, extra) in VARIANTS.items():
         if args.only and name not in args.only:
             continue
