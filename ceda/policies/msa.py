@@ -205,11 +205,16 @@ class ScenarioPlanner(RollingHorizonVRP):
             self.plan_times.append(time.perf_counter() - t0)
             return
         first = np.asarray(firsts, dtype=np.int64)
-        for r, (d, x) in enumerate(zip(vehicles, consensus(first))):
+        decided = consensus(first)
+        # a patient once per plan (the warm start of the next decision): the consensus
+        # first patients, then each route's tail, first come first kept
+        used = {int(x) for x in decided if x >= 0}
+        for r, (d, x) in enumerate(zip(vehicles, decided)):
             voters = np.flatnonzero(first[:, r] == x)
             if x >= 0:  # the active part of the first agreeing future's route
-                route = plans[voters[0]][r]
-                self._routes[e][d] = [int(patients[j]) for j in route if j < p]
+                tail = [j for j in plans[voters[0]][r][1:] if j < p and j not in used]
+                used.update(tail)
+                self._routes[e][d] = [int(patients[j]) for j in (x, *tail)]
             elif x == WAIT:
                 sampled = [futures.cells[k, plans[k][r][0] - p] for k in voters]
                 self._wait_at[e, d] = medoid(np.asarray(sampled), cfg.width)
