@@ -33,19 +33,12 @@ from scipy.ndimage import distance_transform_cdt
 from ceda.agents.actions import checked_choices
 from ceda.env.types import PatientStatus
 from ceda.policies.follower import BatchedFollower
+from ceda.policies.relocation import STAGING_POINTS, staging_cells
 from ceda.policies.schedulers import MARGIN, SAFETY
 
 if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
 
-# fractions of (width, height) of the points the staging cells are nearest to
-STAGING_POINTS: tuple[tuple[float, float], ...] = (
-    (0.5, 0.5),
-    (0.25, 0.25),
-    (0.75, 0.25),
-    (0.25, 0.75),
-    (0.75, 0.75),
-)
 _ACTIVE = int(PatientStatus.ACTIVE)
 _PENDING = int(PatientStatus.PENDING)
 
@@ -58,19 +51,6 @@ def nearest_calm(calm: np.ndarray) -> np.ndarray:
         return np.arange(h * w, dtype=np.int64)
     _, (iy, ix) = distance_transform_cdt(~calm, metric="taxicab", return_indices=True)
     return (iy * w + ix).reshape(-1).astype(np.int64)
-
-
-def staging_cells(free: np.ndarray, points: tuple[tuple[float, float], ...]) -> np.ndarray:
-    """``int64[K]`` flat cells: the free cell (``free``: ``bool[H, W]``) nearest in
-    Manhattan distance to each point (fractions of the map), ties to the lowest index."""
-    h, w = free.shape
-    ys, xs = np.nonzero(free)
-    flat = ys * w + xs
-    out = np.empty(len(points), np.int64)
-    for k, (fx, fy) in enumerate(points):
-        px, py = round(fx * (w - 1)), round(fy * (h - 1))
-        out[k] = flat[np.argmin(np.abs(xs - px) + np.abs(ys - py))]
-    return out
 
 
 class PositionActions:

@@ -435,11 +435,14 @@ class BatchedFollower:
         hover: np.ndarray,
         airborne: np.ndarray,
         nbr: np.ndarray,
+        keep: np.ndarray | None = None,
     ) -> np.ndarray:
         """:func:`ceda.policies.schedulers.drive` for every world: the first move of the
         hazard-aware path to each drone's target (``slot`` in the field store, ``cell``
         flat; LAND on arrival), hovering by the own zone where ``hover`` (the target is
-        then the own zone), then giving way."""
+        then the own zone), then giving way. ``keep`` (``bool[B, N]``): drones that hold
+        their target cell instead of landing on it: there they step off onto a free
+        neighbour, outside the hazards where one is (:meth:`step_off`), and back."""
         act = self.first_moves(here, slot, cell, nbr, ~hover)
         away = hover & (here != cell)
         if away.any():
@@ -449,6 +452,8 @@ class BatchedFollower:
         home = hover & (here == cell)
         if home.any():  # step off the zone onto a cell no other drone is on, then back
             act = self.step_off(here, home, act, nbr)
+        if keep is not None and (keep & (here == cell)).any():
+            act = self.step_off(here, keep & (here == cell), act, nbr, calm=True)
         return self._give_way(here, slot, act, airborne, nbr)
 
     def first_moves(
@@ -476,16 +481,28 @@ class BatchedFollower:
         return act
 
     def step_off(
-        self, here: np.ndarray, where: np.ndarray, act: np.ndarray, nbr: np.ndarray
+        self,
+        here: np.ndarray,
+        where: np.ndarray,
+        act: np.ndarray,
+        nbr: np.ndarray,
+        calm: bool = False,
     ) -> np.ndarray:
         """Drones ``where`` (``bool[B, N]``) move to their first free neighbour cell that no
-        other drone is on (LAND if none): how a multirotor on the grid holds a position."""
+        other drone is on (LAND if none): how a multirotor on the grid holds a position.
+        ``calm``: the first such cell outside every hazard where there is one (a move out
+        of a hazard may fail, and wind drains three times the battery)."""
         n = here.shape[1]
         wi, di = np.nonzero(where)
         cells = nbr[wi, di]  # [K, 4]
         others = np.arange(n)[None, :] != di[:, None]  # [K, N]
         taken = ((cells[:, :, None] == here[wi][:, None, :]) & others[:, None, :]).any(2)
         free = (cells < self.c) & ~taken
+        if calm:
+            wind, signal = self._hazards(wi)
+            inside = np.minimum(cells, self.c - 1)
+            clean = free & ~(wind | signal)[np.arange(len(wi))[:, None], inside]
+            free = np.where(clean.any(axis=1, keepdims=True), clean, free)
         act[wi, di] = np.where(free.any(axis=1), np.argmax(free, axis=1), _LAND)
         return act
 

@@ -7,9 +7,11 @@ no longer fits before the horizon, commits to returning and lands on arrival. Th
 airborne drones claim patients greedily, best (drone, patient) pair first under the rule,
 so no two drones chase one patient; a pair is feasible only if the drone can reach the
 patient and still get home. A drone left without a claim waits near its idle point while
-patients are still to come, and goes home to land once none are. Every world decides at
-once (:class:`ceda.policies.follower.BatchedFollower`); the per-world functions below
-(``FieldCache``, ``drive``, ``must_return``) fly the ``vrp`` planners' routes.
+patients are still to come, and goes home to land once none are; with ``relocate``
+(:mod:`ceda.policies.relocation`) it waits on the cell its rule matches it to instead.
+Every world decides at once (:class:`ceda.policies.follower.BatchedFollower`); the
+per-world functions below (``FieldCache``, ``drive``, ``must_return``) fly the ``vrp``
+planners' routes.
 
 Rules (lower key is better):
 ``edf``  earliest deadline: ``(t_rem, cost)``;
@@ -29,6 +31,14 @@ from ceda.env.types import Action, PatientStatus
 from ceda.planning.hazard import CostField, energy_field, step_field
 from ceda.policies.base import register
 from ceda.policies.follower import BatchedFollower
+from ceda.policies.relocation import (
+    DEFAULT_RELOCATE,
+    Relocator,
+    check_relocate,
+    hazard_reserve,
+    relocated_name,
+    wait_costs,
+)
 
 if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
@@ -82,15 +92,21 @@ def greedy_claims(key: np.ndarray) -> np.ndarray:
 
 class SmartScheduler:
     """Claim-based, hazard-aware, battery-aware scheduler with a priority rule, decided
-    for all worlds at once (:class:`ceda.policies.follower.BatchedFollower`)."""
+    for all worlds at once (:class:`ceda.policies.follower.BatchedFollower`).
+    ``relocate``: where a drone without a claim waits (:mod:`ceda.policies.relocation`;
+    ``"none"``, by its landing zone, is the paper's baselines' behaviour)."""
 
-    def __init__(self, rule: str, safety: float = SAFETY, margin: float = MARGIN) -> None:
+    def __init__(
+        self, rule: str, safety: float = SAFETY, margin: float = MARGIN, relocate: str = "none"
+    ) -> None:
         if rule not in RULES:
             raise ValueError(f"rule {rule!r} is unknown: choose one of {', '.join(RULES)}")
         self.rule = rule
-        self.name = f"smart_{rule}" if rule in ("edf", "nnpw") else rule
+        self.relocate = check_relocate(relocate)
+        self.name = relocated_name(f"smart_{rule}" if rule in ("edf", "nnpw") else rule, relocate)
         self.safety = safety
         self.margin = margin
+        self._reloc = None if relocate == "none" else Relocator(relocate)
         self._follower = BatchedFollower()
         self._returning = np.zeros((0, 0), dtype=bool)
         self._claims = np.zeros((0, 0), dtype=np.int64)  # roster index per drone, -1 none
@@ -107,12 +123,17 @@ class SmartScheduler:
             self._claims = np.full((b, n), -1, dtype=np.int64)
             self._follower.forget()
             self._seen = np.zeros(b, dtype=bool)
+            if self._reloc is not None:  # the waiting cells are extra target slots
+                self._reloc.reset(env)
+                self._follower = BatchedFollower(extra=self._reloc.k)
         else:
             worlds = np.asarray(worlds, dtype=np.int64)
             self._returning[worlds] = False
             self._claims[worlds] = -1
             self._follower.forget(worlds)
             self._seen[worlds] = False
+            if self._reloc is not None:
+                self._reloc.reset(env, worlds)
 
     def act(self, obs: np.ndarray, env: VecDroneDeliveryEnv) -> np.ndarray:
         s, cfg = env.state, env.cfg
@@ -120,10 +141,20 @@ class SmartScheduler:
         if self._returning.shape != (b, n):
             self.reset(env)
         f = self._follower
+        if self._reloc is not None:
+            self._reloc.update(env)
+            f.extra_cells = self._reloc.cells
         f.sync(env)
         here = s.pos[..., 1] * cfg.width + s.pos[..., 0]
         airborne = ~s.landed
-        self._returning |= f.must_return(env, here, ~self._returning, self.safety, self.margin)
+        ask = ~self._returning
+        if self._reloc is None:
+            self._returning |= f.must_return(env, here, ask, self.safety, self.margin)
+        else:  # a waiting drone keeps a reserve for a hazard refresh on its way home
+            away = self._reloc.target >= 0
+            reserve = self.margin + hazard_reserve(cfg)
+            self._returning |= f.must_return(env, here, ask & ~away, self.safety, self.margin)
+            self._returning |= f.must_return(env, here, ask & away, self.safety, reserve)
         status = s.status
         active = status == PatientStatus.ACTIVE
         free = airborne & ~self._returning
@@ -146,7 +177,45 @@ class SmartScheduler:
         cell = f.slot_cells[np.arange(b)[:, None], slot]
         pending = (status == PatientStatus.PENDING).any(axis=1)
         idle = free & ~has & (pending | active.any(axis=1))[:, None]
-        return f.drive(here, slot, cell, idle, airborne, f.neighbours(here))
+        if self._reloc is None:
+            return f.drive(here, slot, cell, idle, airborne, f.neighbours(here))
+        go = self._wait(env, here, idle)
+        slot = np.where(go, n + status.shape[1] + self._reloc.target, slot)
+        cell = np.where(go, f.slot_cells[np.arange(b)[:, None], slot], cell)
+        return f.drive(here, slot, cell, idle & ~go, airborne, f.neighbours(here), keep=go)
+
+    def _wait(self, env: VecDroneDeliveryEnv, here: np.ndarray, idle: np.ndarray) -> np.ndarray:
+        """``bool[B, N]``: idle drones that wait on a matched cell (re-matched at events,
+        :class:`~ceda.policies.relocation.Relocator`), costs from the follower's fields."""
+        r, f, s = self._reloc, self._follower, env.state
+        assert r is not None
+        due = r.due(env, idle)
+        if due.any():
+            worlds = np.flatnonzero(due)
+            n, k, w = here.shape[1], r.k, len(worlds)
+            first = n + s.status.shape[1]  # the waiting cells' slots follow the patients'
+            wi, slots = np.repeat(worlds, k), first + np.tile(np.arange(k), w)
+            wd, zones = np.repeat(worlds, n), np.tile(np.arange(n), w)
+            go, back = {}, {}
+            for kind in ("steps", "energy"):  # drone -> cell, and cell -> the drone's zone
+                go[kind] = f.values(kind, wi, slots, here[wi]).reshape(w, k, n).transpose(0, 2, 1)
+                back[kind] = f.values(kind, wd, zones, r.cells[wd]).reshape(w, n, k)
+            reserve = self.margin + hazard_reserve(env.cfg)
+            for i, e in enumerate(worlds.tolist()):
+                cost = wait_costs(
+                    go["steps"][i],
+                    go["energy"][i],
+                    back["steps"][i],
+                    back["energy"][i],
+                    s.battery[e],
+                    int(s.t[e]),
+                    env.cfg.horizon,
+                    self.safety,
+                    reserve,
+                )
+                drones = np.flatnonzero(idle[e])
+                r.assign(e, drones, cost[drones])
+        return r.waiting(idle)
 
     def _claim(
         self,
@@ -164,7 +233,7 @@ class SmartScheduler:
         where breadth-first bounds on them cannot settle the test."""
         s, f, horizon = env.state, self._follower, env.cfg.horizon
         k, (n, m) = len(worlds), (here.shape[1], active.shape[1])
-        hk, pc = here[worlds], f.slot_cells[worlds, n:]  # [K, N], [K, M]
+        hk, pc = here[worlds], f.slot_cells[worlds, n : n + m]  # [K, N], [K, M]
         pk, pj = np.nonzero(active)
         cost = np.full((k, n, m), np.inf)
         cost[pk, :, pj] = f.values("steps", worlds[pk], n + pj, hk[pk])
@@ -367,3 +436,7 @@ def _hover(
 for _rule in RULES:
     _name = f"smart_{_rule}" if _rule in ("edf", "nnpw") else _rule
     register(_name)(lambda rule=_rule, **kw: SmartScheduler(rule, **kw))
+    # idle drones wait on matched cells (the default rule; ``relocate=`` picks another)
+    register(f"{_name}+relocate")(
+        lambda rule=_rule, **kw: SmartScheduler(rule, **{"relocate": DEFAULT_RELOCATE, **kw})
+    )

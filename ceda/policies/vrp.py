@@ -21,7 +21,8 @@ under the same rules; the roster is all it knows that the others do not.
 
 Between solves each drone flies to the first patient of its route still to serve with the
 schedulers' machinery (hazard-aware first moves, give-way, hovering, battery rule). A drone
-with no route waits near its landing zone while patients may still come, else lands.
+with no route waits near its landing zone while patients may still come, else lands; with
+``relocate`` (:mod:`ceda.policies.relocation`) it waits on the cell its rule matches it to.
 """
 
 from __future__ import annotations
@@ -34,10 +35,19 @@ import numpy as np
 
 from ceda.env.types import Action, PatientStatus
 from ceda.errors import CedaError
-from ceda.planning.grid import UNREACHABLE
 from ceda.planning.hgs import HGSSettings, solve_hgs
 from ceda.planning.routing import TIME_SCALE, RoutingProblem, RoutingResult, SolverSettings, solve
 from ceda.policies.base import register
+from ceda.policies.relocation import (
+    DEFAULT_RELOCATE,
+    Relocator,
+    check_relocate,
+    hazard_reserve,
+    relocated_name,
+    wait_cell,
+    wait_costs,
+)
+from ceda.policies.relocation import hazard_cells as _hazard_cells
 from ceda.policies.schedulers import MARGIN, SAFETY, FieldCache, drive, home_costs, must_return
 
 if TYPE_CHECKING:
@@ -59,7 +69,9 @@ class RollingHorizonVRP:
     (:mod:`ceda.planning.hgs`, budget ``hgs``); ``prize``: what dropping a patient costs,
     ``"current"`` (its weight now) or ``"expiry"`` (the weight it will have when its timer
     runs out or the episode ends, from its survival parameters: what η loses if nobody
-    serves it).
+    serves it); ``relocate``: where a drone without a route waits
+    (:mod:`ceda.policies.relocation`; ``"none"``, by its landing zone, is the planners'
+    behaviour).
 
     A solve that fails (an exception, no solution) or times out keeps the previous plan
     and is counted (``stats()``: ``failed``, ``timeouts``, ``fallbacks``); never a crash.
@@ -82,6 +94,7 @@ class RollingHorizonVRP:
         hgs: HGSSettings | None = None,
         prize: str = "current",
         name: str | None = None,
+        relocate: str = "none",
     ) -> None:
         if isinstance(replan_every, bool) or not isinstance(replan_every, int) or replan_every < 1:
             raise CedaError(f"replan_every = {replan_every!r} must be an integer >= 1")
@@ -101,7 +114,9 @@ class RollingHorizonVRP:
         self.solver = solver
         self.prize = prize
         self.clairvoyant = clairvoyant
-        self.name = name or ("oracle" if clairvoyant else "vrp")
+        self.relocate = check_relocate(relocate)
+        self._reloc = None if relocate == "none" else Relocator(relocate)
+        self.name = name or relocated_name("oracle" if clairvoyant else "vrp", relocate)
         self.replan_every = replan_every
         self.lateness = float(lateness)
         self.safety = float(safety)
@@ -141,7 +156,11 @@ class RollingHorizonVRP:
             self._waits.clear()
             self.solve_times, self.plan_times = [], []
             self.decisions = self.failed = self.limit_hits = self.timeouts = self.fallbacks = 0
+            if self._reloc is not None:
+                self._reloc.reset(env)
             return
+        if self._reloc is not None:
+            self._reloc.reset(env, worlds)
         self._fields.forget(worlds)
         for w in np.asarray(worlds).reshape(-1):
             self._waits.pop(int(w), None)
@@ -160,6 +179,8 @@ class RollingHorizonVRP:
         w = cfg.width
         zone_cells = env.zones[:, 1] * w + env.zones[:, 0]
         actions = np.full((b, n), int(Action.LAND), dtype=np.int64)  # landed: ignored
+        if self._reloc is not None:
+            self._reloc.update(env)
         for e in range(b):
             airborne = ~s.landed[e]
             if not airborne.any():
@@ -168,9 +189,10 @@ class RollingHorizonVRP:
             steps_f, energy_f = self._fields.get(env, e)
             here = s.pos[e, :, 1] * w + s.pos[e, :, 0]
             home_steps, home_energy = home_costs(steps_f, energy_f, zone_cells, here)
-            self._returning[e] |= must_return(
-                env, e, home_steps, home_energy, self.safety, self.margin
-            )
+            margin: float | np.ndarray = self.margin
+            if self._reloc is not None:  # a waiting drone keeps a reserve for a refresh
+                margin = margin + hazard_reserve(cfg) * (self._reloc.target[e] >= 0)
+            self._returning[e] |= must_return(env, e, home_steps, home_energy, self.safety, margin)
             stamp = s.status[e].tobytes() + self._returning[e].tobytes() + s.landed[e].tobytes()
             # re-plan at every event, when the hazards move, and every replan_every steps
             if (
@@ -366,6 +388,7 @@ class RollingHorizonVRP:
         waits = cached[1]
         target = zone_cells.copy()
         hover = np.zeros(n, dtype=bool)
+        idle = np.zeros(n, dtype=bool)  # no route while patients may still come
         seen = int((status != PatientStatus.PENDING).sum())
         # how many patients are still to come is public (the configuration's M); where and
         # when they spawn is not, unless clairvoyant
@@ -393,11 +416,49 @@ class RollingHorizonVRP:
                     waits[anchor] = wait_cell(env, e, anchor, hazard)
                 target[d] = waits[anchor]
                 hover[d] = here[d] == target[d]
+                idle[d] = not route
+        if self._reloc is not None:
+            self._wait(env, e, steps_f, here, zone_cells, idle, target, hover)
         # a drone in a hazard may fail to move: the others do not follow it into its cell
         may_stay = hazard[here] & airborne
         return drive(
             env, e, steps_f, here, target, hover, airborne, avoid=hazard, may_stay=may_stay
         )
+
+    def _wait(
+        self,
+        env: VecDroneDeliveryEnv,
+        e: int,
+        steps_f: Any,
+        here: np.ndarray,
+        zone_cells: np.ndarray,
+        idle: np.ndarray,
+        target: np.ndarray,
+        hover: np.ndarray,
+    ) -> None:
+        """Idle drones of world e wait on their matched cells (re-matched at events):
+        ``target`` and ``hover`` are updated in place."""
+        r, s = self._reloc, env.state
+        assert r is not None
+        if r.due_world(env, e, idle):
+            energy_f = self._fields.get(env, e)[1]
+            cells = r.cells[e]
+            cost = wait_costs(
+                steps_f.fields(cells)[:, here].T,
+                energy_f.fields(cells)[:, here].T,
+                steps_f.fields(zone_cells)[:, cells],
+                energy_f.fields(zone_cells)[:, cells],
+                s.battery[e],
+                int(s.t[e]),
+                env.cfg.horizon,
+                self.safety,
+                self.margin + hazard_reserve(env.cfg),
+            )
+            drones = np.flatnonzero(idle)
+            r.assign(e, drones, cost[drones])
+        go = idle & (r.target[e] >= 0)
+        target[go] = r.cells[e, r.target[e, go]]
+        hover[go] = here[go] == target[go]
 
 
 def expiry_weight(env: VecDroneDeliveryEnv, e: int, patients: np.ndarray) -> np.ndarray:
@@ -421,28 +482,6 @@ def expiry_weight(env: VecDroneDeliveryEnv, e: int, patients: np.ndarray) -> np.
     return np.maximum(level, now).astype(np.float64)
 
 
-def _hazard_cells(env: VecDroneDeliveryEnv, e: int) -> np.ndarray:
-    """bool per flat cell of world e (plus the blocked sentinel, True): wind or low signal."""
-    s, cfg = env.state, env.cfg
-    p, h, w = cfg.view_radius, cfg.height, cfg.width
-    grid = s.wind[e, p : p + h, p : p + w] | s.signal[e, p : p + h, p : p + w]
-    return np.append(grid.reshape(-1), True)
-
-
-def wait_cell(env: VecDroneDeliveryEnv, e: int, cell: int, hazard: np.ndarray) -> int:
-    """The cell nearest to ``cell`` (ties: lowest index) that is outside every hazard and
-    has a free neighbour outside them too, so a drone can hover there at the base drain and
-    without move failures; ``cell`` itself when there is none."""
-    graph = env.graphs[e]
-    n = graph.size
-    dist = graph.distance_fields(np.array([cell]))[0, :n]
-    nbr = graph.neighbors[:n]
-    ok = ~hazard[:n] & (~hazard[nbr]).any(axis=1) & (dist < UNREACHABLE)
-    if not ok.any():
-        return cell
-    return int(np.argmin(np.where(ok, dist, UNREACHABLE)))
-
-
 @register("vrp")
 def _vrp(**kwargs: Any) -> RollingHorizonVRP:
     return RollingHorizonVRP(clairvoyant=False, **kwargs)
@@ -450,7 +489,20 @@ def _vrp(**kwargs: Any) -> RollingHorizonVRP:
 
 @register("pyvrp")
 def _pyvrp(**kwargs: Any) -> RollingHorizonVRP:
-    return RollingHorizonVRP(clairvoyant=False, solver="pyvrp", name="pyvrp", **kwargs)
+    name = relocated_name("pyvrp", kwargs.get("relocate", "none"))
+    return RollingHorizonVRP(clairvoyant=False, solver="pyvrp", name=name, **kwargs)
+
+
+@register("vrp+relocate")
+def _vrp_relocate(**kwargs: Any) -> RollingHorizonVRP:
+    """``vrp`` whose idle drones wait on matched cells (the default rule)."""
+    return _vrp(**{"relocate": DEFAULT_RELOCATE, **kwargs})
+
+
+@register("pyvrp+relocate")
+def _pyvrp_relocate(**kwargs: Any) -> RollingHorizonVRP:
+    """``pyvrp`` whose idle drones wait on matched cells (the default rule)."""
+    return _pyvrp(**{"relocate": DEFAULT_RELOCATE, **kwargs})
 
 
 @register("oracle")
