@@ -226,7 +226,7 @@ class Relocator:
     Per step a policy calls :meth:`update` (the cells, before its fields read them), then
     :meth:`due` with its idle drones, and :meth:`assign` for each world due; :attr:`target`
     holds each drone's column in :attr:`cells` (-1: none), :attr:`matches` the matchings
-    of each world's episode so far."""
+    of each world's episode so far (:attr:`total`: since the last full reset)."""
 
     def __init__(self, rule: str, prior: float = DEMAND_PRIOR) -> None:
         if check_relocate(rule) == "none":
@@ -237,6 +237,7 @@ class Relocator:
         self.valid = np.zeros((0, 0), bool)  # [B, K] first use of its cell
         self.target = np.zeros((0, 0), np.int64)  # [B, N] column of cells, -1 none
         self.matches = np.zeros(0, np.int64)  # [B] matchings this episode
+        self.total = 0  # matchings since the last full reset
         self._centres = np.zeros((0, 0), np.int64)  # [B, K] flat, before hazards
         self._seen = np.zeros((0, 0), bool)  # [B, M] patients the centres were made from
         self._hazards: list[bytes | None] = []  # [B] hazard centres the cells were made for
@@ -251,6 +252,7 @@ class Relocator:
             self.valid = np.zeros((b, self.k), bool)
             self.target = np.full((b, n), -1, np.int64)
             self.matches = np.zeros(b, np.int64)
+            self.total = 0
             self._centres = np.zeros((b, self.k), np.int64)
             self._seen = np.zeros((b, m), bool)
             worlds = np.arange(b)
@@ -363,6 +365,7 @@ class Relocator:
         self.target[e] = -1
         self.target[e, drones] = match(cost)
         self.matches[e] += 1
+        self.total += 1
 
     def waiting(self, idle: np.ndarray) -> np.ndarray:
         """``bool[B, N]``: idle drones with a waiting cell."""

@@ -182,7 +182,10 @@ class SmartScheduler:
         go = self._wait(env, here, idle)
         slot = np.where(go, n + status.shape[1] + self._reloc.target, slot)
         cell = np.where(go, f.slot_cells[np.arange(b)[:, None], slot], cell)
-        return f.drive(here, slot, cell, idle & ~go, airborne, f.neighbours(here), keep=go)
+        # a patient may now spawn under a waiting drone: it steps off and back (as the
+        # planners do) rather than "landing" there, an invalid landing
+        keep = go | (has & (here == cell))
+        return f.drive(here, slot, cell, idle & ~go, airborne, f.neighbours(here), keep=keep)
 
     def _wait(self, env: VecDroneDeliveryEnv, here: np.ndarray, idle: np.ndarray) -> np.ndarray:
         """``bool[B, N]``: idle drones that wait on a matched cell (re-matched at events,
