@@ -50,8 +50,9 @@ from ceda.planning.routing import RoutingProblem, RoutingResult
 from ceda.planning.scenarios import IDLE, WAIT, Futures, consensus, medoid, sample_futures
 from ceda.planning.scenarios import spawn_steps as public_spawn_steps
 from ceda.policies.base import check_seed, register
+from ceda.policies.relocation import hazard_cells, relocated_name, wait_cell
 from ceda.policies.schedulers import drive
-from ceda.policies.vrp import RollingHorizonVRP, _hazard_cells, wait_cell
+from ceda.policies.vrp import RollingHorizonVRP
 
 if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
@@ -100,7 +101,8 @@ class ScenarioPlanner(RollingHorizonVRP):
         if fixed:
             raise CedaError(f"pyvrp_msa fixes {', '.join(fixed)}: it cannot be passed")
         hgs = HGSSettings(max_iterations=iterations, patience=max(iterations // 4, 1))
-        super().__init__(solver="pyvrp", hgs=hgs, name="pyvrp_msa", **kwargs)
+        name = relocated_name("pyvrp_msa", kwargs.get("relocate", "none"))
+        super().__init__(solver="pyvrp", hgs=hgs, name=name, **kwargs)
         self.futures = futures
         self.discount = float(discount)
         self.iterations = iterations
@@ -295,12 +297,14 @@ class ScenarioPlanner(RollingHorizonVRP):
         zone_cells: np.ndarray,
         airborne: np.ndarray,
     ) -> np.ndarray:
-        """``pyvrp``'s execution, with a *wait* drone hovering near its consensus cell."""
+        """``pyvrp``'s execution, with a *wait* drone hovering near its consensus cell (and,
+        with ``relocate``, an idle one on the cell its rule matches it to)."""
         s, w = env.state, env.cfg.width
         status = s.status[e]
-        hazard = _hazard_cells(env, e)
+        hazard = hazard_cells(env, e)
         target = zone_cells.copy()
         hover = np.zeros(env.num_drones, dtype=bool)
+        idle = np.zeros(env.num_drones, dtype=bool)  # no route, no consensus cell
         # how many patients are still to come is public (the configuration's M)
         to_come = int((status != PatientStatus.PENDING).sum()) < env.num_patients
         waiting_work = to_come or bool((status == PatientStatus.ACTIVE).any())
@@ -312,12 +316,15 @@ class ScenarioPlanner(RollingHorizonVRP):
                 target[d] = y * w + x
             elif waiting_work:
                 anchor = self._wait_at[e, d]
+                idle[d] = anchor < 0
                 if anchor < 0:
                     anchor = zone_cells[d]
                 target[d] = self._hover_cell(env, e, steps_f, int(anchor), hazard)
             else:
                 continue  # nothing left to serve: home, and land
             hover[d] = here[d] == target[d]
+        if self._reloc is not None:
+            self._wait(env, e, steps_f, here, zone_cells, idle, target, hover)
         may_stay = hazard[here] & airborne
         return drive(
             env, e, steps_f, here, target, hover, airborne, avoid=hazard, may_stay=may_stay
