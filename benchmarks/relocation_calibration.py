@@ -5,6 +5,8 @@ variants is chosen from this table; the evaluation seeds 0-99 are never used her
 
     .venv/bin/python benchmarks/relocation_calibration.py --episodes 20 --seed 1000 \\
         --json docs/results/relocation_calibration.json
+    .venv/bin/python benchmarks/relocation_calibration.py \\
+        --table docs/results/relocation_calibration.json   # the table of docs/baselines.md
 
 Per (scenario, policy, rule): mean η with its 95 % Student-t CI half-width, the mean paired
 difference to ``none`` with its CI, collisions (obstacle and inter-drone, per episode),
@@ -64,6 +66,29 @@ def measure(policy: str, rule: str, scenario: str, episodes: int, seed: int) -> 
     }
 
 
+def table(path: Path) -> str:
+    """The markdown table of docs/baselines.md from a JSON this script wrote."""
+    data = json.loads(path.read_text())
+    rows = [
+        "| scenario | policy | rule | η (± 95 % CI) | η − none (paired) | collisions | "
+        "invalid landings | empty batteries | all landed | matchings / episode |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in data["results"]:
+        rows.append(
+            f"| {r['scenario']} | {r['base']} | {r['rule']} | {r['eta_mean']:.3f} ± "
+            f"{r['eta_ci']:.3f} | {r.get('eta_vs_none', 0.0):+.3f} ± "
+            f"{r.get('eta_vs_none_ci', 0.0):.3f} | "
+            f"{r['obstacle_collisions'] + r['drone_collisions']:.2f} | "
+            f"{r['invalid_landings']:.2f} | {r['empty_batteries']} | {r['landed_all']:.2f} | "
+            f"{r['matches_per_episode']:.1f} |"
+        )
+    means = " · ".join(f"{k} {v:.3f}" for k, v in data["mean_eta_per_rule"].items())
+    rows.append("")
+    rows.append(f"Mean η over every (scenario, policy): {means}; best rule: {data['best_rule']}.")
+    return "\n".join(rows)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenarios", default=",".join(HARD_SCENARIOS))
@@ -72,7 +97,11 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--table", type=Path, default=None, help="print the table of a JSON")
     args = parser.parse_args()
+    if args.table is not None:
+        print(table(args.table))
+        return
     if set(range(args.seed, args.seed + args.episodes)) & set(EVALUATION_SEEDS):
         parser.error(
             f"seeds {args.seed}..{args.seed + args.episodes - 1} overlap the "

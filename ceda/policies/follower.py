@@ -436,13 +436,16 @@ class BatchedFollower:
         airborne: np.ndarray,
         nbr: np.ndarray,
         keep: np.ndarray | None = None,
+        may_stay: np.ndarray | None = None,
     ) -> np.ndarray:
         """:func:`ceda.policies.schedulers.drive` for every world: the first move of the
         hazard-aware path to each drone's target (``slot`` in the field store, ``cell``
         flat; LAND on arrival), hovering by the own zone where ``hover`` (the target is
         then the own zone), then giving way. ``keep`` (``bool[B, N]``): drones that hold
         their target cell instead of landing on it: there they step off onto a free
-        neighbour, outside the hazards where one is (:meth:`step_off`), and back."""
+        neighbour, outside the hazards where one is (:meth:`step_off`), and back.
+        ``may_stay`` (``bool[B, N]``): drones whose move may fail; following one into the
+        cell it leaves then counts as a clash too (the planners' ``_avoid_drones``)."""
         act = self.first_moves(here, slot, cell, nbr, ~hover)
         away = hover & (here != cell)
         if away.any():
@@ -454,7 +457,12 @@ class BatchedFollower:
             act = self.step_off(here, home, act, nbr)
         if keep is not None and (keep & (here == cell)).any():
             act = self.step_off(here, keep & (here == cell), act, nbr, calm=True)
-        return self._give_way(here, slot, act, airborne, nbr)
+        return self._give_way(here, slot, act, airborne, nbr, may_stay)
+
+    def in_hazard(self, here: np.ndarray) -> np.ndarray:
+        """``bool[B, N]``: drones on a wind or low-signal cell (where a move may fail)."""
+        wind, signal = self._hazards(np.arange(here.shape[0]))
+        return (wind | signal)[np.arange(here.shape[0])[:, None], here]
 
     def first_moves(
         self,
@@ -513,23 +521,27 @@ class BatchedFollower:
         act: np.ndarray,
         airborne: np.ndarray,
         nbr: np.ndarray,
+        may_stay: np.ndarray | None = None,
     ) -> np.ndarray:
         """Where two airborne drones would meet in a cell or swap, the later one takes its
-        cheapest move that clashes with nobody (``schedulers._avoid_drones``)."""
+        cheapest move that clashes with nobody (``schedulers._avoid_drones``; ``may_stay``:
+        see :meth:`drive`)."""
         n = here.shape[1]
         ids = np.arange(n)
+        stay = np.zeros_like(airborne) if may_stay is None else may_stay
         for j in range(1, n):
             ask = airborne[:, j] & (act[:, j] != _LAND)
             if not ask.any():
                 continue
             nxt = self.next_cells(here, act, nbr)
             others = airborne & (ids != j)
-            ask &= _clashes(nxt[:, j, None], nxt, here, here[:, j], others)[:, 0]
+            ask &= _clashes(nxt[:, j, None], nxt, here, here[:, j], others, stay)[:, 0]
             if not ask.any():
                 continue
             wi = np.flatnonzero(ask)
             cells = nbr[wi, j]
-            ok = (cells < self.c) & ~_clashes(cells, nxt[wi], here[wi], here[wi, j], others[wi])
+            clash = _clashes(cells, nxt[wi], here[wi], here[wi, j], others[wi], stay[wi])
+            ok = (cells < self.c) & ~clash
             best, has = self._cheapest(wi, slot[wi, j], cells, ok)
             act[wi[has], j] = best[has]
         return act
@@ -583,12 +595,19 @@ class BatchedFollower:
 
 
 def _clashes(
-    cells: np.ndarray, nxt: np.ndarray, here: np.ndarray, here_j: np.ndarray, others: np.ndarray
+    cells: np.ndarray,
+    nxt: np.ndarray,
+    here: np.ndarray,
+    here_j: np.ndarray,
+    others: np.ndarray,
+    stay: np.ndarray,
 ) -> np.ndarray:
     """``bool[K, C]``: would drone j in ``cells[k, c]`` meet another airborne drone there,
-    or swap with one (that drone stays in its cell and moves into j's)?"""
+    or swap with one (that drone stays in its cell and moves into j's), or follow one
+    whose move may fail (``stay``, ``bool[K, N]``) into the cell it leaves?"""
     hit = cells[:, :, None] == nxt[:, None, :]
-    hit |= (cells[:, :, None] == here[:, None, :]) & (nxt == here_j[:, None])[:, None, :]
+    left = (nxt == here_j[:, None]) | stay
+    hit |= (cells[:, :, None] == here[:, None, :]) & left[:, None, :]
     return (hit & others[:, None, :]).any(axis=2)
 
 

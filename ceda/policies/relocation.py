@@ -51,7 +51,7 @@ if TYPE_CHECKING:
 RELOCATE = ("none", "stages", "kcentres", "demand")
 # the rule of the registered ``+relocate`` variants, chosen on calibration seeds 1000-1019
 # (docs/baselines.md, "Where idle drones wait")
-DEFAULT_RELOCATE = "kcentres"
+DEFAULT_RELOCATE = "demand"
 LLOYD_ITERS = 50  # enough for the centres of a 64 x 64 map to settle (they stop early)
 DEMAND_PRIOR = 1.0  # clustered spawns: weight of the uniform prior, in patients
 # fractions of (width, height) of the points the staging cells are nearest to

@@ -185,7 +185,11 @@ class SmartScheduler:
         # a patient may now spawn under a waiting drone: it steps off and back (as the
         # planners do) rather than "landing" there, an invalid landing
         keep = go | (has & (here == cell))
-        return f.drive(here, slot, cell, idle & ~go, airborne, f.neighbours(here), keep=keep)
+        # drones gather where demand is: none follows another out of a hazard (its move
+        # may fail, which the world counts as a collision for both)
+        stay = f.in_hazard(here) & airborne
+        nbr = f.neighbours(here)
+        return f.drive(here, slot, cell, idle & ~go, airborne, nbr, keep=keep, may_stay=stay)
 
     def _wait(self, env: VecDroneDeliveryEnv, here: np.ndarray, idle: np.ndarray) -> np.ndarray:
         """``bool[B, N]``: idle drones that wait on a matched cell (re-matched at events,
