@@ -10,11 +10,13 @@ The grid is a coordinate search (a full product is too slow for the 2-core machi
 discounts at the first K and iterations listed, then the Ks at the best discount, then
 the iterations at the best (K, discount). Every setting plays the same ``--episodes``
 seeds of every hard scenario; the best mean η over all those episodes wins (ties: the
-cheaper K × iterations). ``--confirm`` replays the chosen setting and ``pyvrp`` on that many
-seeds per scenario. Timing: each hard scenario and a wide_area world with 8 drones, one
-world at a time (a flight tick), the wall time of every ``act`` call, and of the calls
-with a decision point (a re-plan: sampling, K solves, consensus). Times are wall times on
-whatever else the machine runs.
+cheaper K × iterations). A few episodes per setting cannot separate close settings, so
+``--confirm`` replays the search's pick, the ``--finalists`` and ``pyvrp`` on that many
+seeds per scenario (calibration seeds too), and the final choice is the best of those
+(ties: the cheaper). Timing: each hard scenario and a wide_area world with 8 drones, one
+world at a time (a flight tick), for every confirmed setting: the wall time of every
+``act`` call, and of the calls with a decision point (a re-plan: sampling, K solves,
+consensus). Times are wall times on whatever else the machine runs.
 """
 
 from __future__ import annotations
@@ -147,21 +149,49 @@ def timed(name: str, kwargs: dict[str, Any], cfg: EnvConfig, episodes: int, seed
     }
 
 
-def timing(chosen: dict[str, Any], episodes: int, seed: int) -> list[dict[str, Any]]:
+def timing(settings: list[dict[str, Any]], episodes: int, seed: int) -> list[dict[str, Any]]:
     worlds = [(s, EnvConfig.scenario(s)) for s in HARD_SCENARIOS]
     worlds.append(("wide_area_n8", EnvConfig.scenario("wide_area", num_drones=8)))
     rows = []
     for label, cfg in worlds:
-        for name, kw in (("pyvrp", {}), ("pyvrp_msa", chosen)):
-            row = {"world": label, **timed(name, kw, cfg, episodes, seed)}
+        for name, kw in (("pyvrp", {}), *(("pyvrp_msa", c) for c in settings)):
+            row = {"world": label, **kw, **timed(name, kw, cfg, episodes, seed)}
             print(
-                f"{label} {row['policy']} N={row['num_drones']}: tick {row['tick_ms_mean']:.1f}"
-                f" / {row['tick_ms_max']:.1f} ms, decision {row['decision_ms_mean']:.1f} /"
-                f" {row['decision_ms_max']:.1f} ms, over 250 ms {row['ticks_over_250ms']}",
+                f"{label} {row['policy']} {kw} N={row['num_drones']}: tick"
+                f" {row['tick_ms_mean']:.1f} / {row['tick_ms_max']:.1f} ms, decision"
+                f" {row['decision_ms_mean']:.1f} / {row['decision_ms_max']:.1f} ms,"
+                f" over 250 ms {row['ticks_over_250ms']}",
                 flush=True,
             )
             rows.append(row)
     return rows
+
+
+def confirm(args: argparse.Namespace, picked: dict[str, Any]) -> dict[str, Any]:
+    """The search's pick and the finalists against ``pyvrp`` on ``--confirm`` seeds per
+    scenario; ``chosen`` is the best of them (ties: the cheaper K × iterations)."""
+    base = play("pyvrp", {}, args.confirm, args.seed)
+    report(base)
+    settings = [picked, *(f for f in args.finalists if f != picked)]
+    rows = []
+    for kw in settings:
+        row = play("pyvrp_msa", kw, args.confirm, args.seed)
+        versus(row, base)
+        report(row)
+        rows.append(row)
+    best = max(rows, key=lambda r: (round(r["eta_mean"], 4), -r["futures"] * r["iterations"]))
+    chosen = {k: best[k] for k in ("futures", "discount", "iterations")}
+    seeds = [args.seed, args.seed + args.confirm - 1]
+    return {"seeds": seeds, "pyvrp": base, "settings": rows, "chosen": chosen}
+
+
+def finalists(text: str) -> list[dict[str, Any]]:
+    """``K:discount:iterations,...``"""
+    out = []
+    for item in text.split(","):
+        k, disc, it = item.split(":")
+        out.append({"futures": int(k), "discount": float(disc), "iterations": int(it)})
+    return out
 
 
 def floats(text: str) -> list[float]:
@@ -180,6 +210,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=4, help="seeds per scenario")
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--confirm", type=int, default=20, help="seeds per scenario, 0: skip")
+    parser.add_argument("--finalists", type=finalists, default=finalists("8:0.25:100"))
     parser.add_argument("--timing-episodes", type=int, default=1)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
@@ -188,25 +219,25 @@ def main() -> None:
         parser.error(f"seeds {args.seed}..{args.seed + span - 1} overlap the evaluation seeds")
     base = play("pyvrp", {}, args.episodes, args.seed)
     report(base)
-    chosen, grid = search(args, base)
-    print(f"chosen: {chosen}", flush=True)
+    picked, grid = search(args, base)
+    print(f"search: {picked}", flush=True)
     out: dict[str, Any] = {
         "command": "benchmarks/msa_calibration.py " + " ".join(sys.argv[1:]),
         "machine": f"{platform.node()} ({platform.processor() or platform.machine()})",
         "seeds": [args.seed, args.seed + args.episodes - 1],
         "pyvrp": base,
         "grid": grid,
-        "chosen": chosen,
+        "search": picked,
+        "chosen": picked,
     }
+    timed_settings = [picked]
     if args.confirm:
-        confirm_base = play("pyvrp", {}, args.confirm, args.seed)
-        confirm = play("pyvrp_msa", chosen, args.confirm, args.seed)
-        versus(confirm, confirm_base)
-        report(confirm_base)
-        report(confirm)
-        out["confirm"] = {"seeds": [args.seed, args.seed + args.confirm - 1]}
-        out["confirm"].update(pyvrp=confirm_base, pyvrp_msa=confirm)
-    out["timing"] = timing(chosen, args.timing_episodes, args.seed)
+        out["confirm"] = confirm(args, picked)
+        out["chosen"] = out["confirm"]["chosen"]
+        keys = ("futures", "discount", "iterations")
+        timed_settings = [{k: r[k] for k in keys} for r in out["confirm"]["settings"]]
+    print(f"chosen: {out['chosen']}", flush=True)
+    out["timing"] = timing(timed_settings, args.timing_episodes, args.seed)
     if args.json is not None:
         write_text_atomic(args.json, json.dumps(out, indent=1) + "\n")
 
