@@ -185,6 +185,12 @@ def wait_cell(env: VecDroneDeliveryEnv, e: int, cell: int, hazard: np.ndarray) -
     return int(np.argmin(np.where(ok, dist, UNREACHABLE)))
 
 
+def _xy(mask: np.ndarray) -> np.ndarray:
+    """``int64[P, 2]``: the ``(x, y)`` of the cells where ``mask`` (``bool[H, W]``) holds."""
+    ys, xs = np.nonzero(mask)
+    return np.stack([xs, ys], axis=1)
+
+
 def match(cost: np.ndarray) -> np.ndarray:
     """``int64[D]``: the column of each row of ``cost [D, K]`` (inf: forbidden) in an
     assignment of least total cost among those with the most allowed pairs, one row per
@@ -242,7 +248,7 @@ class Relocator:
         self._seen = np.zeros((0, 0), bool)  # [B, M] patients the centres were made from
         self._hazards: list[bytes | None] = []  # [B] hazard centres the cells were made for
         self._stamp: list[bytes | None] = []  # [B] the event the matching was made at
-        self._of_map: dict[int, tuple[object, np.ndarray]] = {}  # id(graph) -> centres
+        self._of_map: dict[tuple, tuple[object, np.ndarray]] = {}  # per map, k, zones
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         b, n, m = env.num_envs, env.num_drones, env.num_patients
@@ -255,14 +261,14 @@ class Relocator:
             self.total = 0
             self._centres = np.zeros((b, self.k), np.int64)
             self._seen = np.zeros((b, m), bool)
+            self._hazards, self._stamp = [None] * b, [None] * b
             worlds = np.arange(b)
         for e in np.asarray(worlds, np.int64).reshape(-1).tolist():
             self.target[e] = -1
             self.matches[e] = 0
             self._seen[e] = False
             self._centres[e] = self._map_centres(env, e)
-            self._hazards = _put(self._hazards, b, e, None)
-            self._stamp = _put(self._stamp, b, e, None)
+            self._hazards[e] = self._stamp[e] = None  # cells and matching are redone
 
     # ------------------------------------------------------------------ cells
 
@@ -281,35 +287,28 @@ class Relocator:
         """The centres that depend on the map only (cached per map); for clustered
         demand, those of the prior alone (no patient seen yet)."""
         graph = env.graphs[e]
-        got = self._of_map.get(id(graph))
+        key = (id(graph), self.k, env.cfg.zones + env.cfg.starts)
+        got = self._of_map.get(key)
         if got is not None and got[0] is graph:
             return got[1]
         free = self._free(env, e)
         if self.rule == "stages":
             cells = staging_cells(free, STAGING_POINTS)
-        elif self.rule == "kcentres":
-            ys, xs = np.nonzero(free)
-            cells = self._centred(np.stack([xs, ys], 1), np.ones(len(xs)), free, "l2")
-        else:
-            allowed = self._spawn_cells(env, e)
-            ys, xs = np.nonzero(allowed)
-            cells = self._centred(np.stack([xs, ys], 1), np.ones(len(xs)), free, "l1")
+        else:  # k-means of the free cells, or k-median of the cells patients spawn on
+            metric, pool = ("l2", free) if self.rule == "kcentres" else ("l1", None)
+            xy = _xy(self._spawn_cells(env, e) if pool is None else pool)
+            cells = nearest_cells(lloyd(xy, np.ones(len(xy)), self.k, metric), free)
         if len(self._of_map) > 64:
             self._of_map.clear()
-        self._of_map[id(graph)] = (graph, cells)
+        self._of_map[key] = (graph, cells)
         return cells
-
-    def _centred(self, xy: np.ndarray, weight: np.ndarray, free: np.ndarray, metric: str):
-        return nearest_cells(lloyd(xy, weight, self.k, metric), free)
 
     def _demand_centres(self, env: VecDroneDeliveryEnv, e: int, seen: np.ndarray) -> np.ndarray:
         """Clustered spawns: the k-median of the seen patients and the uniform prior."""
-        allowed = self._spawn_cells(env, e)
-        ys, xs = np.nonzero(allowed)
-        cells = env.state.roster.cell[e, seen]
-        xy = np.concatenate([np.stack([xs, ys], 1), cells])
-        weight = np.concatenate([np.full(len(xs), self.prior / len(xs)), np.ones(len(cells))])
-        return self._centred(xy, weight, self._free(env, e), "l1")
+        prior = _xy(self._spawn_cells(env, e))
+        xy = np.concatenate([prior, env.state.roster.cell[e, seen]])
+        weight = np.concatenate([np.full(len(prior), self.prior / len(prior)), np.ones(seen.sum())])
+        return nearest_cells(lloyd(xy, weight, self.k, "l1"), self._free(env, e))
 
     def update(self, env: VecDroneDeliveryEnv) -> None:
         """Bring :attr:`cells` up to date: new centres where clustered demand saw a new
@@ -370,11 +369,3 @@ class Relocator:
     def waiting(self, idle: np.ndarray) -> np.ndarray:
         """``bool[B, N]``: idle drones with a waiting cell."""
         return idle & (self.target >= 0)
-
-
-def _put(items: list, size: int, i: int, value: object) -> list:
-    """``items`` as a list of ``size`` (padded with None) with ``items[i] = value``."""
-    if len(items) != size:
-        items = [None] * size
-    items[i] = value
-    return items
