@@ -252,3 +252,25 @@ def test_rematching_happens_only_at_events(name):
     assert matched_at_event and all(matched_at_event)
     assert len(matched_at_event) == reloc.total
     assert reloc.total < steps / 5  # far fewer matchings than decisions
+
+
+def test_a_waiting_drone_keeps_the_hazard_reserve_on_its_way_home():
+    cfg = EnvConfig.scenario("golden_hour")
+    env = VecDroneDeliveryEnv(1, cfg, seed=1000, autoreset=False)
+    policy = make_policy("smart_nnpw+relocate")
+    policy.reset(env)
+    obs = env.observations
+    for _ in range(300):  # until a drone waits on its cell, away from its zone
+        obs = env.step(policy.act(obs, env)).obs
+        waiting = np.flatnonzero((policy._reloc.target[0] >= 0) & ~policy._returning[0])
+        if len(waiting):
+            break
+    assert len(waiting)
+    d = int(waiting[0])
+    f, s = policy._follower, env.state
+    here = s.pos[0, :, 1] * cfg.width + s.pos[0, :, 0]
+    home = float(f.values("energy", np.array([0]), np.array([d]), here[[d]])[0])
+    # enough for the plain battery rule, not with the reserve for a hazard refresh
+    s.battery[0, d] = 1.2 * home + 2.0 + 0.5 * hazard_reserve(cfg)
+    policy.act(obs, env)
+    assert policy._returning[0, d]
