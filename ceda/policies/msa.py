@@ -58,9 +58,9 @@ if TYPE_CHECKING:
     from ceda.env.core import VecDroneDeliveryEnv
 
 # chosen on calibration seeds 1000-1019 (benchmarks/msa_calibration.py, docs/baselines.md)
-FUTURES = 8
-DISCOUNT = 0.5
-ITERATIONS = 100
+FUTURES = 2
+DISCOUNT = 0.25
+ITERATIONS = 10
 _OWN = ("solver", "clairvoyant", "hgs", "name", "prize")  # fixed by this planner
 
 
