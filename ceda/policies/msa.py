@@ -42,14 +42,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ceda import rng as crng
 from ceda.env.types import PatientStatus
 from ceda.errors import CedaError
 from ceda.planning.hgs import HGSSettings
 from ceda.planning.routing import RoutingProblem, RoutingResult
 from ceda.planning.scenarios import IDLE, WAIT, Futures, consensus, medoid, sample_futures
 from ceda.planning.scenarios import spawn_steps as public_spawn_steps
-from ceda.policies.base import check_seed, register
+from ceda.policies.base import STREAM_POLICY, check_seed, register
 from ceda.policies.relocation import hazard_cells, relocated_name, wait_cell
 from ceda.policies.schedulers import drive
 from ceda.policies.vrp import RollingHorizonVRP
@@ -154,7 +153,7 @@ class ScenarioPlanner(RollingHorizonVRP):
         )
         futures = sample_futures(
             int(s.key[e]),
-            (crng.STREAM_POLICY, self.seed, n_seen),
+            (STREAM_POLICY, self.seed, n_seen),
             allowed,
             seen_flat,
             (self.futures, len(spawn)),
