@@ -49,8 +49,7 @@ from ceda.planning.routing import RoutingProblem, RoutingResult
 from ceda.planning.scenarios import IDLE, WAIT, Futures, consensus, medoid, sample_futures
 from ceda.planning.scenarios import spawn_steps as public_spawn_steps
 from ceda.policies.base import STREAM_POLICY, check_seed, register
-from ceda.policies.relocation import hazard_cells, relocated_name, wait_cell
-from ceda.policies.schedulers import drive
+from ceda.policies.relocation import relocated_name
 from ceda.policies.vrp import RollingHorizonVRP
 
 if TYPE_CHECKING:
@@ -287,60 +286,10 @@ class ScenarioPlanner(RollingHorizonVRP):
 
     # ------------------------------------------------------------------ execution
 
-    def _execute(
-        self,
-        env: VecDroneDeliveryEnv,
-        e: int,
-        steps_f: Any,
-        here: np.ndarray,
-        zone_cells: np.ndarray,
-        airborne: np.ndarray,
-    ) -> np.ndarray:
-        """``pyvrp``'s execution, with a *wait* drone hovering near its consensus cell (and,
-        with ``relocate``, an idle one on the cell its rule matches it to)."""
-        s, w = env.state, env.cfg.width
-        status = s.status[e]
-        hazard = hazard_cells(env, e)
-        target = zone_cells.copy()
-        hover = np.zeros(env.num_drones, dtype=bool)
-        idle = np.zeros(env.num_drones, dtype=bool)  # no route, no consensus cell
-        # how many patients are still to come is public (the configuration's M)
-        to_come = int((status != PatientStatus.PENDING).sum()) < env.num_patients
-        waiting_work = to_come or bool((status == PatientStatus.ACTIVE).any())
-        for d in np.flatnonzero(airborne & ~self._returning[e]):
-            route = [j for j in self._routes[e][d] if status[j] == PatientStatus.ACTIVE]
-            self._routes[e][d] = route
-            if route:
-                x, y = s.roster.cell[e, route[0]]
-                target[d] = y * w + x
-            elif waiting_work:
-                anchor = self._wait_at[e, d]
-                idle[d] = anchor < 0
-                if anchor < 0:
-                    anchor = zone_cells[d]
-                target[d] = self._hover_cell(env, e, steps_f, int(anchor), hazard)
-            else:
-                continue  # nothing left to serve: home, and land
-            hover[d] = here[d] == target[d]
-        if self._reloc is not None:
-            self._wait(env, e, steps_f, here, zone_cells, idle, target, hover)
-        may_stay = hazard[here] & airborne
-        return drive(
-            env, e, steps_f, here, target, hover, airborne, avoid=hazard, may_stay=may_stay
-        )
-
-    def _hover_cell(
-        self, env: VecDroneDeliveryEnv, e: int, steps_f: Any, anchor: int, hazard: np.ndarray
-    ) -> int:
-        """:func:`wait_cell` of ``anchor``, cached per world until the hazards move (the
-        cache ``pyvrp`` keeps for its own hover cells)."""
-        cached = self._waits.get(e)
-        if cached is None or cached[0] is not steps_f:
-            cached = (steps_f, {})
-            self._waits[e] = cached
-        if anchor not in cached[1]:
-            cached[1][anchor] = wait_cell(env, e, anchor, hazard)
-        return cached[1][anchor]
+    def _wait_anchor(self, e: int, d: int) -> int:
+        """A *wait* drone hovers near its consensus cell (``pyvrp``'s execution otherwise;
+        an idle one, with no consensus cell, follows ``relocate`` when one is given)."""
+        return int(self._wait_at[e, d])
 
 
 def _first(route: list[int], p: int) -> int:

@@ -368,6 +368,12 @@ class RollingHorizonVRP:
 
     # ------------------------------------------------------------------ execution
 
+    def _wait_anchor(self, e: int, d: int) -> int:
+        """A flat cell drone ``d`` of world ``e`` waits by when it has no route, or -1 for
+        its landing zone (and the ``relocate`` rule): a sample-scenario planner's consensus
+        cell (:mod:`ceda.policies.msa`)."""
+        return -1
+
     def _execute(
         self,
         env: VecDroneDeliveryEnv,
@@ -409,14 +415,16 @@ class RollingHorizonVRP:
                 hover[d] = here[d] == target[d]
             elif route or waiting_work:
                 # early for a future patient, or nothing to do yet: hover near the patient
-                # (or the landing zone) on a clean cell, where waiting drains least
+                # (or the planner's own waiting cell, else the landing zone) on a clean
+                # cell, where waiting drains least
+                own = -1 if route else self._wait_anchor(e, d)
                 x, y = s.roster.cell[e, route[0]] if route else env.zones[d]
-                anchor = int(y * w + x)
+                anchor = own if own >= 0 else int(y * w + x)
                 if anchor not in waits:
                     waits[anchor] = wait_cell(env, e, anchor, hazard)
                 target[d] = waits[anchor]
                 hover[d] = here[d] == target[d]
-                idle[d] = not route
+                idle[d] = not route and own < 0
         if self._reloc is not None:
             self._wait(env, e, steps_f, here, zone_cells, idle, target, hover)
         # a drone in a hazard may fail to move: the others do not follow it into its cell
