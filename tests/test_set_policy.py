@@ -191,7 +191,8 @@ def test_world_distribution_is_seeded_and_held_out_grid_lies_outside_it():
         assert outside, f"{name} changes nothing outside the training ranges"
 
 
-def test_train_set_runs_logs_checkpoints_and_resumes(tmp_path):
+def tiny_set_config() -> SetTrainConfig:
+    """A token-set run of two 2-episode rounds on 12-14 cell worlds (seconds)."""
     dist = WorldDistribution(
         num_drones=(2, 2),
         num_patients=(4, 5),
@@ -201,7 +202,7 @@ def test_train_set_runs_logs_checkpoints_and_resumes(tmp_path):
         t_max=(30, 40),
         p_paper=0.0,
     )
-    cfg = SetTrainConfig(
+    return SetTrainConfig(
         rounds=2,
         num_envs=2,
         d=16,
@@ -213,6 +214,10 @@ def test_train_set_runs_logs_checkpoints_and_resumes(tmp_path):
         eval_episodes=1,
         distribution=dist,
     )
+
+
+def test_train_set_runs_logs_checkpoints_and_resumes(tmp_path):
+    cfg = tiny_set_config()
     import ceda.agents.set_train as st
 
     st.VALIDATION = ("baseline",)

@@ -114,30 +114,10 @@ def test_kill_9_then_resume_neither_loses_the_checkpoint_nor_repeats_rounds(tmp_
 def tiny(monkeypatch):
     """A tiny token-set run (as in tests/test_set_policy.py), validated on baseline only."""
     import ceda.agents.set_train as st
-    from ceda.agents.worlds import WorldDistribution
+    from tests.test_set_policy import tiny_set_config
 
     monkeypatch.setattr(st, "VALIDATION", ("baseline",))
-    dist = WorldDistribution(
-        num_drones=(2, 2),
-        num_patients=(4, 5),
-        size=(12, 14),
-        n_init=(2, 3),
-        spawn_interval=(10, 20),
-        t_max=(30, 40),
-        p_paper=0.0,
-    )
-    return st.SetTrainConfig(
-        rounds=2,
-        num_envs=2,
-        d=16,
-        heads=2,
-        learning_starts=16,
-        batch_size=16,
-        buffer_size=500,
-        eval_every=2,
-        eval_episodes=1,
-        distribution=dist,
-    )
+    return tiny_set_config()
 
 
 def test_resume_cuts_the_logs_back_to_the_checkpoint(tmp_path, tiny):
