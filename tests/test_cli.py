@@ -5,6 +5,7 @@ import yaml
 from typer.testing import CliRunner
 
 from ceda.cli.main import app
+from ceda.errors import CedaError
 
 runner = CliRunner()
 
@@ -190,3 +191,21 @@ def test_bench_quick_runs_every_section_and_writes_json(tmp_path):
     names = [row["name"] for rows in data["sections"].values() for row in rows]
     assert "paper: gradient update" in names and "policy smart_edf" in names
     assert all(row["median"] > 0 for rows in data["sections"].values() for row in rows)
+
+
+def test_list_says_what_each_policy_reads():
+    """Which comparisons are fair: the clairvoyant oracles read the roster, the
+    anticipating planners the public spawn process, the rest the current state."""
+    from ceda.policies import available
+    from ceda.policies.base import READS, reads
+
+    result = runner.invoke(app, ["evaluate", "--list"])
+    assert result.exit_code == 0, result.output
+    said = {line.split()[0]: line.split(" reads ", 1)[1] for line in result.output.splitlines()}
+    assert set(said) == {*available(), "ceda", "ceda-paper", "ceda-targets"}
+    assert said["oracle"] == said["oracle_ortools"] == READS["roster"]
+    assert said["pyvrp_msa"] == said["smart_nnpw+relocate"] == READS["spawn"]
+    assert said["smart_edf"] == said["pyvrp"] == said["ceda"] == READS["state"]
+    assert all(said[n] == READS[reads(n)] for n in available())
+    with pytest.raises(CedaError, match="'nope' is unknown"):
+        reads("nope")

@@ -228,9 +228,14 @@ def evaluate_cmd(
     from ceda.policies import available
 
     if list_:
+        from ceda.policies.base import READS, reads
         from ceda.policies.resolve import SHIPPED
 
-        typer.echo("\n".join(sorted([*available(), *(f"{n} (shipped)" for n in SHIPPED)])))
+        # what each reads, so a reader sees which comparisons are fair
+        rows = [(f"{n} (shipped)", READS["state"]) for n in SHIPPED]
+        rows += [(n, READS[reads(n)]) for n in available()]
+        width = max(len(n) for n, _ in rows)
+        typer.echo("\n".join(f"{n:<{width}}  reads {r}" for n, r in sorted(rows)))
         return
     try:
         names = _split(compare, "--compare") if compare is not None else [policy]

@@ -51,11 +51,25 @@ def episode_uniform(env: VecDroneDeliveryEnv, seed: int, shape: tuple[int, ...])
 
 
 _REGISTRY: dict[str, Callable[..., Policy]] = {}
+# what a policy reads beyond the config's constants: which comparisons are fair
+READS = {
+    "state": "the current state only",
+    "spawn": "the current state and the public spawn process",
+    "roster": "the full roster, future patients included (clairvoyant)",
+}
+_READS: dict[str, str] = {}
 
 
-def register(name: str) -> Callable[[Callable[..., Policy]], Callable[..., Policy]]:
+def register(
+    name: str, reads: str = "state"
+) -> Callable[[Callable[..., Policy]], Callable[..., Policy]]:
+    """Register ``name``; ``reads`` is a key of :data:`READS`."""
+    if reads not in READS:
+        raise ValueError(f"reads = {reads!r} is unknown: choose one of {', '.join(READS)}")
+
     def deco(factory: Callable[..., Policy]) -> Callable[..., Policy]:
         _REGISTRY[name] = factory
+        _READS[name] = reads
         return factory
 
     return deco
@@ -69,3 +83,10 @@ def make_policy(name: str, **kwargs: object) -> Policy:
     if name not in _REGISTRY:
         raise CedaError(f"policy {name!r} is unknown: choose one of {', '.join(available())}")
     return _REGISTRY[name](**kwargs)
+
+
+def reads(name: str) -> str:
+    """What registered policy ``name`` reads (a key of :data:`READS`)."""
+    if name not in _READS:
+        raise CedaError(f"policy {name!r} is unknown: choose one of {', '.join(available())}")
+    return _READS[name]

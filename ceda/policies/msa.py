@@ -300,6 +300,6 @@ def _first(route: list[int], p: int) -> int:
     return route[0] if route[0] < p else WAIT
 
 
-@register("pyvrp_msa")
+@register("pyvrp_msa", reads="spawn")
 def _pyvrp_msa(**kwargs: Any) -> ScenarioPlanner:
     return ScenarioPlanner(**kwargs)

@@ -6,7 +6,7 @@ Every step, per world: a drone whose remaining battery no longer covers the way 
 no longer fits before the horizon, commits to returning and lands on arrival. The other
 airborne drones claim patients greedily, best (drone, patient) pair first under the rule,
 so no two drones chase one patient; a pair is feasible only if the drone can reach the
-patient and still get home. A drone left without a claim waits near its idle point while
+patient and still get home. A drone left without a claim hovers by its landing zone while
 patients are still to come, and goes home to land once none are; with ``relocate``
 (:mod:`ceda.policies.relocation`) it waits on the cell its rule matches it to instead.
 Every world decides at once (:class:`ceda.policies.follower.BatchedFollower`); the
@@ -444,6 +444,6 @@ for _rule in RULES:
     _name = f"smart_{_rule}" if _rule in ("edf", "nnpw") else _rule
     register(_name)(lambda rule=_rule, **kw: SmartScheduler(rule, **kw))
     # idle drones wait on matched cells (the default rule; ``relocate=`` picks another)
-    register(f"{_name}+relocate")(
+    register(f"{_name}+relocate", reads="spawn")(
         lambda rule=_rule, **kw: SmartScheduler(rule, **{"relocate": DEFAULT_RELOCATE, **kw})
     )

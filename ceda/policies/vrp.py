@@ -501,19 +501,19 @@ def _pyvrp(**kwargs: Any) -> RollingHorizonVRP:
     return RollingHorizonVRP(clairvoyant=False, solver="pyvrp", name=name, **kwargs)
 
 
-@register("vrp+relocate")
+@register("vrp+relocate", reads="spawn")
 def _vrp_relocate(**kwargs: Any) -> RollingHorizonVRP:
     """``vrp`` whose idle drones wait on matched cells (the default rule)."""
     return _vrp(**{"relocate": DEFAULT_RELOCATE, **kwargs})
 
 
-@register("pyvrp+relocate")
+@register("pyvrp+relocate", reads="spawn")
 def _pyvrp_relocate(**kwargs: Any) -> RollingHorizonVRP:
     """``pyvrp`` whose idle drones wait on matched cells (the default rule)."""
     return _pyvrp(**{"relocate": DEFAULT_RELOCATE, **kwargs})
 
 
-@register("oracle")
+@register("oracle", reads="roster")
 def _oracle(**kwargs: Any) -> RollingHorizonVRP:
     """The clairvoyant upper reference: the whole roster, on PyVRP with the online budget;
     dropping a patient costs the weight it will have at expiry."""
@@ -521,7 +521,7 @@ def _oracle(**kwargs: Any) -> RollingHorizonVRP:
     return RollingHorizonVRP(clairvoyant=True, name="oracle", **kwargs)
 
 
-@register("oracle_ortools")
+@register("oracle_ortools", reads="roster")
 def _oracle_ortools(**kwargs: Any) -> RollingHorizonVRP:
     """The earlier oracle (OR-Tools, current weights), kept to measure the rebuild."""
     return RollingHorizonVRP(clairvoyant=True, name="oracle_ortools", **kwargs)
