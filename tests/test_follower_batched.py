@@ -160,8 +160,12 @@ def test_the_side_by_side_runs_reach_every_corner(monkeypatch):
     run_side_by_side(CONFIGS["n4_high_pfail"][0], 8, "targets_raw", 100, seed=2)
     run_side_by_side(CONFIGS["n4_high_pfail"][0], 8, "smart_edf", 100, seed=2)
     run_side_by_side(EnvConfig(**{**SMALL, "horizon": 40}), 8, "smart_nnpw", 60, seed=4)
+    run_side_by_side(CONFIGS["n4_high_pfail"][0], 8, "smart_nnpw", 100, seed=3)
+    crowded = {**SMALL, "num_drones": 4, "landing_zones": CORNERS4, "num_patients": 24}
+    crowded.update(n_init=4, spawn_interval=3, horizon=80)  # patients spawn under drones
+    run_side_by_side(EnvConfig(**crowded), 8, "smart_nnpw", 80, seed=0)
     for corner in ("give_way", "separate", "step_off", "return_battery", "return_late",
-                   "land_waits"):  # fmt: skip
+                   "land_waits", "step_off_calm", "give_way_hazard"):  # fmt: skip
         assert hits[corner] > 0, corner
 
 

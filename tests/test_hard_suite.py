@@ -100,6 +100,15 @@ def test_clustered_rosters_are_much_tighter_than_uniform_ones():
 # ---------------------------------------------------------------------- the suites
 
 
+def test_the_best_online_policy_is_taken_over_every_registered_online_policy():
+    from ceda.experiments.definitions import FLOORS, ONLINE, REFERENCE
+    from ceda.policies.base import available, reads
+
+    online = {n for n in available() if reads(n) != "roster"} - set(FLOORS)
+    assert set(ONLINE) == online and len(ONLINE) == len(online)
+    assert reads(REFERENCE) == "roster" and REFERENCE not in ONLINE
+
+
 def test_paper_scenarios_are_unchanged_and_the_suites_are_one_table():
     assert SUITES == {"paper": PAPER_SCENARIOS, "hard": HARD_SCENARIOS}
     assert PAPER_SCENARIOS == (

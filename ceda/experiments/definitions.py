@@ -518,9 +518,25 @@ def build_plan(opts: Options) -> Plan:
 # (here, not in ceda.experiments.suite, so the suite runner, the report and this module
 # import in one direction)
 
-# the online policies the calibration takes the best of (issue 15): no learned policy,
-# no floor, no clairvoyance
-ONLINE = ("naive_nnpw", "smart_edf", "smart_nnpw", "slf", "pds", "vrp", "pyvrp")
+# the online policies the calibration takes the best of: every registered policy that
+# does not read the future (issue 25, item 4), no floor, no learned policy
+# (tests/test_hard_suite.py checks it against the registry's ``reads``)
+ONLINE = (
+    "naive_nnpw",
+    "smart_edf",
+    "smart_nnpw",
+    "slf",
+    "pds",
+    "vrp",
+    "pyvrp",
+    "smart_edf+relocate",
+    "smart_nnpw+relocate",
+    "slf+relocate",
+    "pds+relocate",
+    "vrp+relocate",
+    "pyvrp+relocate",
+    "pyvrp_msa",
+)
 REFERENCE = "oracle"
 FLOORS = ("random", "random_targets")
 

@@ -525,17 +525,20 @@ class BatchedFollower:
     ) -> np.ndarray:
         """Where two airborne drones would meet in a cell or swap, the later one takes its
         cheapest move that clashes with nobody (``schedulers._avoid_drones``; ``may_stay``:
-        see :meth:`drive`)."""
+        see :meth:`drive`: drone 0 gives way only rather than follow one of those)."""
         n = here.shape[1]
         ids = np.arange(n)
         stay = np.zeros_like(airborne) if may_stay is None else may_stay
-        for j in range(1, n):
+        # drone 0 has the way, except that it too does not follow a drone that may stay
+        for j in range(0 if stay.any() else 1, n):
             ask = airborne[:, j] & (act[:, j] != _LAND)
             if not ask.any():
                 continue
             nxt = self.next_cells(here, act, nbr)
             others = airborne & (ids != j)
             ask &= _clashes(nxt[:, j, None], nxt, here, here[:, j], others, stay)[:, 0]
+            if j == 0:
+                ask &= ((nxt[:, :1] == here) & stay & others).any(axis=1)
             if not ask.any():
                 continue
             wi = np.flatnonzero(ask)

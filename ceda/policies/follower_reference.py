@@ -4,7 +4,9 @@
 target executor exactly as they decided up to commit ``5a868c7``: one world at a time
 in Python, each world's fields in a :class:`~ceda.planning.hazard.CostField` rebuilt
 whenever its hazards move, the give-way, hovering and separation rules as loops over
-drones. No policy uses them. They are kept, frozen, so that
+drones; the smart baselines since with issue 25's fixes (a refresh reserve in the battery
+rule, stepping off a patient that spawns underneath, not following a drone out of a hazard),
+made in both places. No policy uses them. They are kept, frozen, so that
 ``tests/test_follower_batched.py`` can check the batched
 :class:`~ceda.policies.follower.BatchedFollower` move for move against them, and ``ceda
 bench --section follower`` can time both in one process. Change them only to follow a
@@ -25,6 +27,7 @@ from ceda.agents.actions import TargetActions
 from ceda.env.observation import ObservationLayout
 from ceda.env.types import Action, PatientStatus
 from ceda.planning.hazard import CostField, energy_field, step_field
+from ceda.policies.relocation import hazard_cells, hazard_reserve
 from ceda.policies.schedulers import MARGIN, SAFETY
 
 if TYPE_CHECKING:
@@ -109,12 +112,17 @@ def drive(
     target: np.ndarray,
     hover: np.ndarray,
     airborne: np.ndarray,
+    keep: np.ndarray | None = None,
+    may_stay: np.ndarray | None = None,
 ) -> np.ndarray:
     moves = field.first_moves(here, target)
     act = np.where(moves >= 0, moves, LAND)
     for i in np.flatnonzero(hover):
         act[i] = hover_move(env, e, i, here[i], target[i])
-    return avoid_drones(env, e, field, here, target, act, airborne)
+    if keep is not None:
+        for i in np.flatnonzero(keep & (here == target)):
+            act[i] = step_off(env, e, i, here[i], calm=True)
+    return avoid_drones(env, e, field, here, target, act, airborne, may_stay)
 
 
 def avoid_drones(
@@ -125,21 +133,31 @@ def avoid_drones(
     target: np.ndarray,
     act: np.ndarray,
     airborne: np.ndarray,
+    may_stay: np.ndarray | None = None,
 ) -> np.ndarray:
     act = act.copy()
     n = len(here)
     graph = env.graphs[e]
-    for j in range(1, n):
+    stay = np.zeros(n, bool) if may_stay is None else may_stay
+    for j in range(0 if stay.any() else 1, n):
         if not airborne[j] or act[j] == LAND:
             continue
         nxt = next_cells(env, e, here, act)
         others = [i for i in range(n) if i != j and airborne[i]]
 
-        def clashes(cell: int, j: int = j, nxt: np.ndarray = nxt, others: list = others) -> bool:
-            return any(cell == nxt[i] or (cell == here[i] and nxt[i] == here[j]) for i in others)
+        def clashes(
+            cell: int, j: int = j, nxt: np.ndarray = nxt, others: list = others, st=stay
+        ) -> bool:
+            return any(
+                cell == nxt[i] or (cell == here[i] and (nxt[i] == here[j] or st[i])) for i in others
+            )
 
         if not clashes(int(nxt[j])):
             continue
+        if j == 0 and not any(nxt[0] == here[i] and stay[i] for i in others):
+            continue  # drone 0 has the way, but does not follow a drone that may stay
+        if COUNT and not clashes(int(nxt[j]), st=np.zeros(n, bool)):
+            CORNERS["give_way_hazard"] += 1
         f = field.fields(np.array([target[j]]))[0]
         options = []
         for k, cell in enumerate(graph.neighbors[here[j]]):
@@ -159,10 +177,23 @@ def hover_move(env: VecDroneDeliveryEnv, e: int, i: int, here: int, zone: int) -
         return move if move >= 0 else LAND
     if COUNT:
         CORNERS["step_off"] += 1
+    return step_off(env, e, i, here)
+
+
+def step_off(env: VecDroneDeliveryEnv, e: int, i: int, here: int, calm: bool = False) -> int:
+    """The first free neighbour no other drone is on; ``calm``: outside the hazards where
+    there is one."""
+    graph = env.graphs[e]
     nbr = graph.neighbors[here]
     other = env.state.pos[e][np.arange(env.num_drones) != i]
     taken = set((other[:, 1] * env.cfg.width + other[:, 0]).tolist())
     options = [k for k, cell in enumerate(nbr) if cell < graph.size and int(cell) not in taken]
+    if calm:
+        if COUNT:
+            CORNERS["step_off_calm"] += 1
+        hazard = hazard_cells(env, e)
+        clean = [k for k in options if not hazard[nbr[k]]]
+        options = clean or options
     return options[0] if options else LAND
 
 
@@ -260,9 +291,8 @@ class RefSmartScheduler:
             here = s.pos[e, :, 1] * w + s.pos[e, :, 0]
             airborne = ~s.landed[e]
             home_steps, home_energy = home_costs(steps_f, energy_f, zone_cells, here)
-            self._returning[e] |= must_return(
-                env, e, home_steps, home_energy, self.safety, self.margin
-            )
+            reserve = self.margin + hazard_reserve(cfg)
+            self._returning[e] |= must_return(env, e, home_steps, home_energy, self.safety, reserve)
             target = zone_cells.copy()
             active = np.flatnonzero(s.status[e] == PatientStatus.ACTIVE)
             free = airborne & ~self._returning[e]
@@ -281,7 +311,7 @@ class RefSmartScheduler:
                 feasible = (
                     free[:, None]
                     & np.isfinite(cost)
-                    & (go + self.safety * back + self.margin < s.battery[e][:, None])
+                    & (go + self.safety * back + reserve < s.battery[e][:, None])
                     & (s.t[e] + cost + self.safety * home_steps.max() < cfg.horizon)
                 )
                 key = priority(self.rule, cost, s.timer[e, active], s.weight[e, active])
@@ -293,7 +323,9 @@ class RefSmartScheduler:
             target[has] = cells[:, 1] * w + cells[:, 0]
             pending = (s.status[e] == PatientStatus.PENDING).any()
             idle = free & (claimed < 0) & (pending | (active.size > 0))
-            actions[e] = drive(env, e, steps_f, here, target, idle, airborne)
+            keep = has & (here == target)
+            stay = hazard_cells(env, e)[here] & airborne
+            actions[e] = drive(env, e, steps_f, here, target, idle, airborne, keep, stay)
         return actions
 
 

@@ -28,9 +28,9 @@ only if the drone can reach the cell and still get home with the battery rule's 
 plus :func:`hazard_reserve`, before the horizon (:func:`wait_costs`). Re-matched only at
 events (:meth:`Relocator.due`): a spawn, delivery or expiry, a drone becoming idle or
 busy, turning home or landing, a hazard refresh. A drone left without a cell waits by its
-zone as before. While a drone waits on (or flies to) its cell, its return rule keeps the
-extra :func:`hazard_reserve` (issue 25, defect 3c): a refresh can move zones onto its way
-home, which is longer than from its zone.
+zone as before. Every drone's return rule keeps the extra :func:`hazard_reserve` (issue
+25, defect 3c): a refresh can move zones onto its way home, the longer the farther it
+waits from its zone.
 """
 
 from __future__ import annotations

@@ -2,13 +2,17 @@
 paths and a battery-aware return-and-land rule, differing only in the priority rule.
 
 Every step, per world: a drone whose remaining battery no longer covers the way home
-(expected energy along the hazard-aware path × ``safety`` + ``margin``), or whose way home
-no longer fits before the horizon, commits to returning and lands on arrival. The other
-airborne drones claim patients greedily, best (drone, patient) pair first under the rule,
-so no two drones chase one patient; a pair is feasible only if the drone can reach the
-patient and still get home. A drone left without a claim hovers by its landing zone while
-patients are still to come, and goes home to land once none are; with ``relocate``
-(:mod:`ceda.policies.relocation`) it waits on the cell its rule matches it to instead.
+(expected energy along the hazard-aware path × ``safety`` + ``margin`` + the reserve a
+hazard refresh may add to that way, :func:`~ceda.policies.relocation.hazard_reserve`), or
+whose way home no longer fits before the horizon, commits to returning and lands on
+arrival. The other airborne drones claim patients greedily, best (drone, patient) pair
+first under the rule, so no two drones chase one patient; a pair is feasible only if the
+drone can reach the patient and still get home. A drone left without a claim hovers by
+its landing zone while patients are still to come, and goes home to land once none are;
+with ``relocate`` (:mod:`ceda.policies.relocation`) it waits on the cell its rule matches
+it to instead. A patient that spawns under its drone is served by stepping off and back
+(landing there would be invalid); no drone follows another out of a wind or low-signal
+cell, whose move may fail.
 Every world decides at once (:class:`ceda.policies.follower.BatchedFollower`); the
 per-world functions below (``FieldCache``, ``drive``, ``must_return``) fly the ``vrp``
 planners' routes.
@@ -147,14 +151,9 @@ class SmartScheduler:
         f.sync(env)
         here = s.pos[..., 1] * cfg.width + s.pos[..., 0]
         airborne = ~s.landed
-        ask = ~self._returning
-        if self._reloc is None:
-            self._returning |= f.must_return(env, here, ask, self.safety, self.margin)
-        else:  # a waiting drone keeps a reserve for a hazard refresh on its way home
-            away = self._reloc.target >= 0
-            reserve = self.margin + hazard_reserve(cfg)
-            self._returning |= f.must_return(env, here, ask & ~away, self.safety, self.margin)
-            self._returning |= f.must_return(env, here, ask & away, self.safety, reserve)
+        # every drone keeps a reserve for a hazard refresh on its way home (issue 25, 3c)
+        reserve = self.margin + hazard_reserve(cfg)
+        self._returning |= f.must_return(env, here, ~self._returning, self.safety, reserve)
         status = s.status
         active = status == PatientStatus.ACTIVE
         free = airborne & ~self._returning
@@ -177,16 +176,16 @@ class SmartScheduler:
         cell = f.slot_cells[np.arange(b)[:, None], slot]
         pending = (status == PatientStatus.PENDING).any(axis=1)
         idle = free & ~has & (pending | active.any(axis=1))[:, None]
-        if self._reloc is None:
-            return f.drive(here, slot, cell, idle, airborne, f.neighbours(here))
-        go = self._wait(env, here, idle)
-        slot = np.where(go, n + status.shape[1] + self._reloc.target, slot)
-        cell = np.where(go, f.slot_cells[np.arange(b)[:, None], slot], cell)
-        # a patient may now spawn under a waiting drone: it steps off and back (as the
-        # planners do) rather than "landing" there, an invalid landing
+        go = np.zeros_like(idle)
+        if self._reloc is not None:
+            go = self._wait(env, here, idle)
+            slot = np.where(go, n + status.shape[1] + self._reloc.target, slot)
+            cell = np.where(go, f.slot_cells[np.arange(b)[:, None], slot], cell)
+        # a patient may spawn under its drone (or under a waiting drone): it steps off and
+        # back, as the planners do, rather than "landing" there, an invalid landing (3b)
         keep = go | (has & (here == cell))
-        # drones gather where demand is: none follows another out of a hazard (its move
-        # may fail, which the world counts as a collision for both)
+        # none follows a drone out of a wind or low-signal cell: its move may fail, which
+        # the world counts as a collision for both (3a)
         stay = f.in_hazard(here) & airborne
         nbr = f.neighbours(here)
         return f.drive(here, slot, cell, idle & ~go, airborne, nbr, keep=keep, may_stay=stay)
@@ -245,7 +244,7 @@ class SmartScheduler:
         cost = np.full((k, n, m), np.inf)
         cost[pk, :, pj] = f.values("steps", worlds[pk], n + pj, hk[pk])
         battery, t = s.battery[worlds][:, :, None], s.t[worlds][:, None, None]
-        safety, margin = self.safety, self.margin
+        safety, margin = self.safety, self.margin + hazard_reserve(env.cfg)
 
         def fits(go: np.ndarray, back: np.ndarray) -> np.ndarray:  # [K, N, M]
             return go + safety * back + margin < battery
@@ -389,7 +388,9 @@ def _avoid_drones(
     act = act.copy()
     n = len(here)
     graph = env.graphs[e]
-    for j in range(1, n):
+    stay = np.zeros(n, bool) if may_stay is None else may_stay
+    # drone 0 has the way, except that it too does not follow a drone that may stay
+    for j in range(0 if stay.any() else 1, n):
         if not airborne[j] or act[j] == int(Action.LAND):
             continue
         nxt = next_cells(env, e, here, act)
@@ -397,15 +398,13 @@ def _avoid_drones(
 
         def clashes(cell: int, j: int = j, nxt: np.ndarray = nxt, others: list = others) -> bool:
             return any(
-                cell == nxt[i]
-                or (
-                    cell == here[i]
-                    and (nxt[i] == here[j] or (may_stay is not None and may_stay[i]))
-                )
+                cell == nxt[i] or (cell == here[i] and (nxt[i] == here[j] or stay[i]))
                 for i in others
             )
 
         if not clashes(int(nxt[j])):
+            continue
+        if j == 0 and not any(nxt[0] == here[i] and stay[i] for i in others):
             continue
         f = field.fields(np.array([target[j]]))[0]
         options = []

@@ -11,7 +11,8 @@ come from the hazard-aware expected-step and expected-energy fields, so routes a
 and price hazards; a patient's window closes when its timer would run out; dropping a
 patient costs its current weight (the oracle: the weight it will have at expiry); a route
 must end at the landing zone within the battery (the way home counted ``safety`` ×
-expected + ``margin``, as the schedulers' battery rule) and before the horizon.
+expected + ``margin`` + the hazard-refresh reserve, as the schedulers' battery rule) and
+before the horizon.
 
 ``vrp`` and ``pyvrp`` read only active patients (and, from the public configuration, how
 many are still to come, not where or when). ``oracle`` also reads the pending roster
@@ -189,9 +190,8 @@ class RollingHorizonVRP:
             steps_f, energy_f = self._fields.get(env, e)
             here = s.pos[e, :, 1] * w + s.pos[e, :, 0]
             home_steps, home_energy = home_costs(steps_f, energy_f, zone_cells, here)
-            margin: float | np.ndarray = self.margin
-            if self._reloc is not None:  # a waiting drone keeps a reserve for a refresh
-                margin = margin + hazard_reserve(cfg) * (self._reloc.target[e] >= 0)
+            # every drone keeps a reserve for a hazard refresh on its way home (issue 25)
+            margin = self.margin + hazard_reserve(cfg)
             self._returning[e] |= must_return(env, e, home_steps, home_energy, self.safety, margin)
             stamp = s.status[e].tobytes() + self._returning[e].tobytes() + s.landed[e].tobytes()
             # re-plan at every event, when the hazards move, and every replan_every steps
@@ -357,7 +357,7 @@ class RollingHorizonVRP:
         return RoutingProblem(
             travel=travel,
             energy=energy,
-            capacity=s.battery[e, vehicles] - self.margin,
+            capacity=s.battery[e, vehicles] - self.margin - hazard_reserve(cfg),
             end_by=np.full(v, cfg.horizon - t - 2 - 1.0 / TIME_SCALE),  # strictly before
             open=open_,
             close=close,
