@@ -15,6 +15,7 @@ from ceda import ConfigError, EnvConfig
 from ceda.cli.main import app
 from ceda.config import HARD_SCENARIOS, PAPER_SCENARIOS, SCENARIOS, SUITES, apply_overrides
 from ceda.env.generator import cluster_cells, draw_roster, make_obstacle_map
+from ceda.experiments.definitions import HARD_POLICIES
 from ceda.experiments.suite import calibration, suite_scenarios
 
 runner = CliRunner()
@@ -228,9 +229,9 @@ def test_reproduce_adds_the_hard_suite_section(tmp_path):
     section = report[report.index("## 11. The hard suite") :]
     assert "oracle − best online" in section and "| pyvrp |" in section
     rows = (out / "hard_suite.csv").read_text().splitlines()
-    # header, 5 scenarios x (10 planners and baselines + the shipped token-set CEDA, which
-    # plays any M and N)
-    assert len(rows) == 1 + 5 * 11
+    # header, 5 scenarios x (the floors, every online policy and the oracle + the shipped
+    # token-set CEDA, which plays any M and N)
+    assert len(rows) == 1 + 5 * (len(HARD_POLICIES) + 1)
     assert sum(r.split(",")[1].startswith("CEDA") for r in rows) == 5, rows
 
 
@@ -243,4 +244,4 @@ def test_reproduce_names_the_sizes_a_fixed_slot_network_cannot_play(tmp_path):
     report = (out / "report.md").read_text()
     assert "num_patients: checkpoint has 8, config needs 20" in report
     rows = (out / "hard_suite.csv").read_text().splitlines()
-    assert len(rows) == 1 + 5 * 10
+    assert len(rows) == 1 + 5 * len(HARD_POLICIES)
