@@ -410,10 +410,12 @@ PAPER_SCENARIOS = (
     "sparse_patients",
 )
 # The hard suite (beyond the paper, docs/benchmark.md): worlds the planners do not solve.
-# Designed on calibration seeds 1000-1029; reported on evaluation seeds 0-99.
+# Designed on calibration seeds 1000-1029 (redesigned on 1000-1019 against the anticipating
+# planners, 2026-12-22); reported on evaluation seeds 0-99.
 HARD = {
     # short deadlines, spawns spread in time: where a drone waits decides whether the next
-    # patient can be reached at all
+    # patient can be reached at all (timers 30 -> 25 on 2026-12-22, issue 25: with drones
+    # waiting where demand is expected the online planners came within 0.03 of the oracle)
     "golden_hour": {
         "width": 40,
         "height": 40,
@@ -421,22 +423,25 @@ HARD = {
         "num_patients": 20,
         "n_init": 2,
         "spawn_interval": 30,
-        "t_max": 30,
+        "t_max": 25,
     },
     # demand above what the fleet can serve: whom to serve first decides η
     "surge": {"num_patients": 32, "n_init": 6, "spawn_interval": 10, "t_max": 40},
-    # patients around three incident sites drawn per episode
+    # patients around incident sites drawn per episode, more sites than drones (3 sites and
+    # timers of 25 until 2026-12-22, issue 25: four drones waiting at the sites seen so far
+    # served them all, as the oracle did)
     "incident_clusters": {
         "num_drones": 4,
         "num_patients": 28,
         "n_init": 2,
         "spawn_interval": 20,
-        "t_max": 25,
+        "t_max": 15,
         "spawn_layout": "clusters",
-        "num_clusters": 3,
+        "num_clusters": 6,
         "cluster_radius": 4,
     },
-    # a larger map, more drones, batteries that do not cover a full sweep
+    # a larger map, more drones, batteries that do not cover a full sweep (timers 32 -> 20
+    # on 2026-12-22, issue 25: the relocating planners came within 0.03 of the oracle)
     "wide_area": {
         "width": 64,
         "height": 64,
@@ -445,7 +450,7 @@ HARD = {
         "num_patients": 24,
         "n_init": 4,
         "spawn_interval": 25,
-        "t_max": 32,
+        "t_max": 20,
         "battery_capacity": 55.0,
     },
     # heavy command loss in wide low-signal zones

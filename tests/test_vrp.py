@@ -105,6 +105,33 @@ def test_vrp_keeps_the_way_home_within_the_battery():
     assert env.state.status[0, 0] != PatientStatus.DELIVERED
 
 
+@pytest.mark.parametrize("drain", [0.1, 0.0])
+def test_a_route_lasts_no_longer_than_the_battery_keeps_a_drone_airborne(drain):
+    # a drone drains while it waits for a patient's release too: the battery bounds the
+    # route's duration as well as the energy of its moves (none where nothing drains)
+    from ceda.planning.routing import TIME_SCALE
+    from ceda.policies.relocation import hazard_reserve
+    from ceda.policies.schedulers import MARGIN
+
+    cfg = EnvConfig.scenario("wide_area", drain_base=drain)
+    env = VecDroneDeliveryEnv(1, cfg, seed=1000, autoreset=False)
+    policy = make_policy("oracle")
+    policy.reset(env)
+    env.state.battery[0, 0] = 10.0
+    w, n = cfg.width, cfg.num_drones
+    here = env.state.pos[0, :, 1] * w + env.state.pos[0, :, 0]
+    zones = env.zones[:, 1] * w + env.zones[:, 0]
+    steps_f, energy_f = policy._fields.get(env, 0)
+    patients = policy._candidates(env, 0)
+    problem = policy._problem(env, 0, steps_f, energy_f, here, zones, np.arange(n), patients)
+    capacity = env.state.battery[0] - MARGIN - hazard_reserve(cfg)
+    np.testing.assert_allclose(problem.capacity, capacity)
+    by_horizon = cfg.horizon - 2 - 1.0 / TIME_SCALE
+    life = capacity / drain if drain else np.full(n, np.inf)
+    np.testing.assert_allclose(problem.end_by, np.minimum(by_horizon, life))
+    assert problem.end_by[0] < problem.end_by[1] if drain else problem.end_by[0] == by_horizon
+
+
 def test_vrp_does_not_read_pending_patients_but_the_oracle_does():
     moves = {}
     for name in ("vrp", "oracle"):

@@ -354,11 +354,16 @@ class RollingHorizonVRP:
         close = np.where(pending, spawn - t + cfg.t_max, s.timer[e, patients]).astype(np.float64)
         weight = s.weight[e, patients].astype(np.float64)
         penalty = expiry_weight(env, e, patients) if self.prize == "expiry" else weight
+        capacity = s.battery[e, vehicles] - self.margin - hazard_reserve(cfg)
+        end_by = np.full(v, cfg.horizon - t - 2 - 1.0 / TIME_SCALE)  # strictly before
+        if cfg.drain_base > 0:  # an airborne drone drains while it waits too: the battery
+            # also bounds the route's duration, waits for release times included
+            end_by = np.minimum(end_by, np.maximum(capacity, 0.0) / cfg.drain_base)
         return RoutingProblem(
             travel=travel,
             energy=energy,
-            capacity=s.battery[e, vehicles] - self.margin - hazard_reserve(cfg),
-            end_by=np.full(v, cfg.horizon - t - 2 - 1.0 / TIME_SCALE),  # strictly before
+            capacity=capacity,
+            end_by=end_by,
             open=open_,
             close=close,
             penalty=penalty,
