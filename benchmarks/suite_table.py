@@ -6,6 +6,7 @@ solve-time files of ``benchmarks/vrp_solve_times.py``).
     .venv/bin/python benchmarks/suite_table.py                  # the hard-suite tables
     .venv/bin/python benchmarks/suite_table.py --section planners
     .venv/bin/python benchmarks/suite_table.py --section gap    # benchmarks/oracle_gap.py
+    .venv/bin/python benchmarks/suite_table.py --section versus --policy ceda  # paired
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+
+from ceda.experiments.stats import mean_ci
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 
@@ -63,6 +66,32 @@ def eta_table(doc: dict) -> list[str]:
         + " | ".join(ci(doc["calibration"][s]["gap"]) for s in scen)
         + " |"
     )
+    return lines
+
+
+def versus_table(doc: dict, name: str) -> list[str]:
+    """``name`` against each scenario's best online policy and the oracle: η and the
+    paired per-episode differences (same seeds), mean ± 95 % CI."""
+    lines = [
+        f"| scenario | η {name} | best online | η best online | {name} − best online "
+        f"(paired 95 % CI) | oracle − {name} |",
+        "|---|---:|---|---:|---:|---:|",
+    ]
+    for s in doc["scenarios"]:
+        res, best = doc["results"][s], doc["calibration"][s]["best_online"]
+
+        def etas(p: str, res: dict = res) -> list[float]:
+            return [r["eta"] for r in res[p]["episodes"]]
+
+        ours = etas(name)
+        diff = mean_ci([a - b for a, b in zip(ours, etas(best), strict=True)])
+        up = mean_ci([a - b for a, b in zip(etas("oracle"), ours, strict=True)])
+        half = (diff["ci95_high"] - diff["ci95_low"]) / 2
+        lines.append(
+            f"| `{s}` | {ci(res[name]['summary']['eta'])} | {best} "
+            f"| {ci(res[best]['summary']['eta'])} | {diff['mean']:+.3f} ± {half:.3f} "
+            f"| {ci(up)} |"
+        )
     return lines
 
 
@@ -141,13 +170,16 @@ def gap_table() -> list[str]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--section", default="hard", choices=("hard", "planners", "gap"))
+    parser.add_argument("--section", default="hard", choices=("hard", "planners", "gap", "versus"))
+    parser.add_argument("--policy", default="ceda", help="with --section versus")
     parser.add_argument("--json", default="suite_hard.json", help="file under docs/results/")
     args = parser.parse_args()
     if args.section == "planners":
         lines = planners_table()
     elif args.section == "gap":
         lines = gap_table()
+    elif args.section == "versus":
+        lines = versus_table(load(args.json), args.policy)
     else:
         doc = load(args.json)
         metrics = ("delivered", "unserved_w3", "landed_all", "mean_latency", "steps")
