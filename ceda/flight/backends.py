@@ -16,10 +16,11 @@ A backend converts to each vehicle's local frame itself.
 from __future__ import annotations
 
 import abc
+import asyncio
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -78,6 +79,25 @@ class FlightBackend(abc.ABC):
 
     async def sleep(self, dt: float) -> None:
         await self.sleep_until(self.now() + dt)
+
+    async def wait_done(self, fut: asyncio.Future[Any], until: float | None) -> bool:
+        """Wait for ``fut`` (work off the event loop) until backend time ``until`` (None:
+        until it is done); True once it is done. ``fut`` is never cancelled here."""
+        if until is None:
+            await asyncio.wait({fut})
+            return True
+        if not fut.done():
+            timer = asyncio.ensure_future(self.sleep_until(until))
+            try:
+                await asyncio.wait({fut, timer}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                timer.cancel()
+        return fut.done()
+
+    def sample_time(self, i: int) -> float | None:
+        """When vehicle ``i``'s latest telemetry sample was taken (None: none yet)."""
+        tel = self.telemetry(i)
+        return None if tel is None else tel.time
 
     async def connect(self) -> None:  # noqa: B027 (optional hook)
         """Open the links (once, before the first episode)."""
@@ -249,6 +269,20 @@ class KinematicBackend(FlightBackend):
 
     def set_wind_cells(self, wind: np.ndarray | None) -> None:
         self._wind_cells = None if wind is None else np.asarray(wind, dtype=bool)
+
+    async def wait_done(self, fut: asyncio.Future[Any], until: float | None) -> bool:
+        """The simulated clock stands still while the computer thinks: the work is always
+        done in time, so an episode is the same whatever the machine's load."""
+        await asyncio.wait({fut})
+        return True
+
+    def sample_time(self, i: int) -> float | None:
+        # without drawing the telemetry noise (the noise stream stays the flight's own)
+        cut = self._blackout.get(i)
+        if cut is not None and self._t >= cut:
+            last = self._last.get(i)
+            return None if last is None else last.time
+        return self._t
 
     # ---------------------------------------------------------------- telemetry
 

@@ -76,6 +76,7 @@ from ceda.flight.pilot import Pilot
 from ceda.flight.reference import GaussianPath, PaceLimits, Pacer, RunUpProfile
 from ceda.flight.timeouts import within
 from ceda.flight.vehicle import LandedState, MultirotorParams
+from ceda.flight.world import Frame, Worker, WorldJob, WorldSide, WorldUpdate
 from ceda.policies.base import Policy
 
 # `ceda fly --policy` default: the shipped trained policy (docs/model-card.md)
@@ -157,6 +158,12 @@ class FlightConfig:
     # then pass above each other (the separation is measured in 3-D)
     altitude_step_m: float = 0.0
     max_ticks: int | None = None  # None: until the world's episode ends
+    # the world's work in a tick (decisions, paths: off the event loop, docs/flight.md,
+    # "The control loop never waits") may take this share of the tick; the tick then goes
+    # on without it (an overrun) and the work is used once it is done
+    compute_share: float = 0.5
+    # a decision still not made after this long (backend seconds) is a failsafe: land all
+    decision_timeout_s: float = 10.0
     telemetry_timeout_s: float = 1.0
     hold_before_land_s: float = 2.0
     arm_timeout_s: float = 30.0
@@ -186,6 +193,7 @@ class FlightConfig:
             "jerk_m_s3",
             "vehicle_accel_m_s2",
             "telemetry_timeout_s",
+            "decision_timeout_s",
             "arm_timeout_s",
             "takeoff_timeout_s",
             "reposition_tolerance_m",
@@ -216,6 +224,7 @@ class FlightConfig:
             ("caution_speed_m_s", 0.0, 20.0),
             ("vehicle_drag_per_s", 0.0, 10.0),
             ("blip_reach_cells", 0.0, 0.5),
+            ("compute_share", 0.0, 1.0),
         ):
             v = getattr(self, name)
             if v is None and name == "blip_reach_cells":
@@ -280,6 +289,10 @@ class TelemetryLost(FlightError):
         self.age = age
 
 
+class PolicyStalled(FlightError):
+    """The policy's decision (run off the event loop) has not come for too long."""
+
+
 @dataclass
 class EpisodeLog:
     """Everything recorded in one flown episode (arrays are per closed-loop tick)."""
@@ -306,7 +319,11 @@ class EpisodeLog:
     record: dict[str, Any] | None = None  # SPEC §5 metrics of the world's episode
     aborted: str | None = None
     failsafes: list[dict[str, Any]] = field(default_factory=list)
-    overruns: int = 0  # ticks whose work ran past the tick's end
+    # ticks whose work did not fit in the tick, and why: "late" (the tick ended after its
+    # deadline), "policy" (the world's work, off the event loop, was not done by its share
+    # of the tick, and the tick went on without it)
+    overruns: int = 0
+    overrun_why: dict[str, int] = field(default_factory=dict)
     wait_ticks: int = 0  # ticks the world was held for the vehicles (pacing)
     # why ("pace": the vehicles are being led there but are not past half way yet; "lag":
     # their reference is, but a vehicle lags it; "hold" pacing: always "lag")
@@ -325,6 +342,13 @@ class EpisodeLog:
     @property
     def ticks(self) -> int:
         return len(self.error)
+
+    @property
+    def status(self) -> str:
+        """completed, aborted (a failsafe) or interrupted (Ctrl-C)."""
+        if self.aborted is None:
+            return "completed"
+        return "interrupted" if self.aborted == "interrupted" else "aborted"
 
     def error_array(self) -> np.ndarray:
         if not self.error:
@@ -356,6 +380,7 @@ class EpisodeLog:
         rec = dict(self.record or {})
         return {
             **rec,
+            "status": self.status,
             "delivery_rate": rec.get("utilization"),
             "collisions": (rec.get("obstacle_collisions", 0) or 0)
             + (rec.get("drone_collisions", 0) or 0),
@@ -372,6 +397,7 @@ class EpisodeLog:
             "vehicles_down": list(self.vehicles_down),
             "ticks": self.ticks,
             "overruns": self.overruns,
+            "overrun_why": dict(self.overrun_why),
             "wait_ticks": self.wait_ticks,
             "held": self.wait_ticks / self.ticks if self.ticks else None,
             "held_why": dict(self.held_why),
@@ -400,47 +426,46 @@ class EpisodeLog:
 
 
 @dataclass
-class _Frame:
-    """One world step taken, waiting for the vehicles to execute it (the lookahead)."""
-
-    t: int  # the world's step count after it
-    cells: np.ndarray  # [N, 2] where it put every drone
-    landed: np.ndarray  # [N]
-    chosen: np.ndarray  # [N] the decision made for it (the pilot's)
-    applied: np.ndarray  # [N] the decision it applied
-    done: bool
-    record: dict[str, Any] | None  # the world's SPEC §5 record where its episode ended
-    wind: np.ndarray | None  # the wind cells where the hazards moved at this step
-    state: WorldState  # the world after it: an abort scores the executed step's world
-
-
-@dataclass
 class _Loop:
     """The closed loop's state between ticks."""
 
-    env: VecDroneDeliveryEnv
+    env: VecDroneDeliveryEnv  # the worker's while a job runs: read only between jobs
     pacer: Pacer | None
-    obs: np.ndarray = field(init=False)
     cells: np.ndarray = field(init=False)  # [N, 2] the world's cells now
     prev_cells: np.ndarray = field(init=False)  # before the last world step
     intended: np.ndarray = field(init=False)  # [N, 2] their centres (north, east)
     tracked: np.ndarray = field(init=False)  # [N] airborne in the world
     done: bool = False
-    ready: bool = False  # the world's pending moves exist at this tick
+    ready: bool = False  # the world's next step can be executed at this tick
     why: str = "lag"  # why the world is held at this tick
     pace_cap: float | None = None  # the shared pace's cap this tick (a vehicle lags)
     caution: list[int] = field(default_factory=list)  # world steps the policy may re-decide
-    frames: deque[_Frame] = field(default_factory=deque)  # taken, not executed yet
+    frames: deque[Frame] = field(default_factory=deque)  # taken, not executed yet
     front_done: bool = False  # the world's episode has ended (maybe not executed yet)
     executed: int = 0  # world steps the vehicles have executed
     top_up_left: int = 0  # world steps the lookahead may still take in this tick
+    # what the last world job said (:class:`~ceda.flight.world.WorldUpdate`)
+    pilot_ready: bool = False  # the pilot's pending moves exist
+    chosen: np.ndarray = field(init=False)  # [N] its latest decision
+    next_cells: np.ndarray = field(init=False)  # [N, 2] where its pending moves lead
+    pred: np.ndarray | None = None  # [N, H, 2] the cells beyond the world's last step
+    pred_steps: list[int] = field(default_factory=list)  # re-decisions beyond it
+    behind: bool = False  # the world's work was not done by its share of this tick
 
     def __post_init__(self) -> None:
         s = self.env.state
-        self.obs = self.env.observations
         self.cells = s.pos[0].copy()
         self.prev_cells = self.cells
         self.tracked = ~s.landed[0].copy()
+        self.chosen = np.full(len(self.cells), -1, np.int64)
+        self.next_cells = self.cells
+
+    def apply(self, update: WorldUpdate) -> None:
+        """A finished world job: its frames join the lookahead; the pilot's news."""
+        self.frames.extend(update.frames)
+        self.pilot_ready, self.chosen = update.ready, update.chosen
+        self.next_cells, self.front_done = update.next_cells, update.front_done
+        self.pred, self.pred_steps = update.pred, update.pred_steps
 
 
 class Coordinator:
@@ -480,6 +505,9 @@ class Coordinator:
         self._disarm_sent: set[int] = set()
         self._background: set[asyncio.Future[None]] = set()
         self._executed: WorldState | None = None  # the world at the executed step
+        self._side: WorldSide | None = None  # the world and the pilot (the worker's)
+        self._worker: Worker | None = None  # runs the world's jobs off the event loop
+        self._warm: WorldUpdate | None = None  # the warm-up: tick 0's decision, made early
 
     # ------------------------------------------------------------------ helpers
 
@@ -537,11 +565,18 @@ class Coordinator:
         wall0 = time.perf_counter()
         env = VecDroneDeliveryEnv(1, self.env_config, seed=[seed], autoreset=False)
         self._executed = env.state.take(np.array([0]))
-        self.policy.reset(env)
+        cfg = self.cfg
+        pilot = Pilot(self.policy, self.n, self.condition.delay, cfg.horizon_steps)
+        predict = cfg.setpoints == "path"
+        self._side = WorldSide(
+            env, pilot, self._wind_cells, predict=predict, caution=cfg.caution_speed_m_s > 0
+        )
+        self._worker = Worker()
         await self.backend.prepare_episode(seed)
         self.backend.set_wind_cells(self._wind_cells(env))  # the world's wind from the start
         t0 = self.backend.now()
         try:
+            await self._warm_up()
             await self._arm_all()
             await self._takeoff_all()
             await self._reposition(env.state.pos[0].copy())
@@ -555,10 +590,19 @@ class Coordinator:
             await self._land_all()
             raise
         except Exception as exc:
-            kind = "offboard_rejected" if "offboard" in str(exc) else "error"
+            kind = (
+                "policy_stalled"
+                if isinstance(exc, PolicyStalled)
+                else "offboard_rejected"
+                if "offboard" in str(exc)
+                else "error"
+            )
             self._abort(f"failsafe: {type(exc).__name__}: {exc}", kind)
             await self._land_all()
         finally:
+            # a decision still running finishes before the policy serves another episode
+            await self._worker.drain(cfg.decision_timeout_s)
+            self._worker.close()
             if log.record is None:
                 # the executed episode did not end: score the world at the step the vehicles
                 # executed last, not the lookahead's (roster rule)
@@ -586,6 +630,79 @@ class Coordinator:
         }
         self._log.failsafes.append(fs)
         self._event("failsafe", **fs)
+
+    # ------------------------------------------------------------------ the world's work
+
+    async def _warm_up(self) -> None:
+        """The policy's episode reset and its first decision (tick 0's), off the event loop
+        and before arming: the first call of a process (loading a network, the first
+        distance fields) never runs on the clock, and the vehicles are still on the ground.
+        Deciding early is deciding on the same observation: the world has not moved."""
+        assert self._worker is not None and self._side is not None
+        self._event("warm_up")
+        start = time.perf_counter()
+        fut = self._worker.submit(
+            self._side, WorldJob(reset=True, prepare=True), self.backend.now()
+        )
+        await self.backend.wait_done(fut, None)
+        self._warm = self._worker.take()
+        self._event("warm_up_done", wall_s=round(time.perf_counter() - start, 3))
+        await self._await_fresh(self.backend.now())
+
+    async def _work(self, loop: _Loop, job: WorldJob, until: float | None) -> WorldUpdate | None:
+        """Hand ``job`` to the worker and wait for it until backend time ``until`` (None: until
+        it is done); its update is applied to ``loop`` and returned, or None while it runs
+        on (:meth:`_collect` takes it at a later tick)."""
+        assert self._worker is not None and self._side is not None
+        self._worker.submit(self._side, job, self.backend.now())
+        return await self._collect(loop, until)
+
+    async def _collect(self, loop: _Loop, until: float | None) -> WorldUpdate | None:
+        """The running world job's update once it is done (waiting until ``until``)."""
+        w = self._worker
+        assert w is not None
+        if w.job is None:
+            return None
+        if not await self.backend.wait_done(w.job, until):
+            waited = self.backend.now() - w.since
+            if waited > self.cfg.decision_timeout_s:
+                raise PolicyStalled(f"the policy has not decided for {waited:.1f} s")
+            loop.behind = True
+            return None
+        update = w.take()
+        assert update is not None
+        loop.apply(update)
+        return update
+
+    def _room(self, loop: _Loop) -> int:
+        """World steps the lookahead may still take in this tick."""
+        return max(0, min(loop.top_up_left, self.cfg.lookahead_steps - len(loop.frames)))
+
+    async def _top_up(
+        self, loop: _Loop, until: float | None, prepare: bool = False, force: bool = False
+    ) -> WorldUpdate | None:
+        """Step the world towards ``lookahead_steps`` ahead of the vehicles, at most
+        ``top_up_left`` steps (the policy's calls take time; a burst of them would delay
+        the vehicles' next setpoint), after a decision if ``prepare``, after one step
+        whatever the lookahead holds if ``force``. None: not done by ``until``."""
+        job = WorldJob(prepare=prepare, force=force, room=self._room(loop))
+        update = await self._work(loop, job, until)
+        if update is not None:
+            loop.top_up_left -= len(update.frames) - int(force)
+        return update
+
+    async def _await_fresh(self, since: float) -> None:
+        """Wait (at most ``telemetry_timeout_s``) for telemetry taken after ``since`` from
+        every vehicle: after a long wait or computation the subscriptions get their turn
+        before a failsafe judges the samples' age (issue 28: a 2.2 s decision on the event
+        loop read as lost telemetry)."""
+        b = self.backend
+        end = b.now() + self.cfg.telemetry_timeout_s
+        while b.now() < end:
+            times = [b.sample_time(i) for i in range(self.n)]
+            if all(t is not None and t >= since for t in times):
+                return
+            await b.sleep(0.02)
 
     # ------------------------------------------------------------------ phases
 
@@ -731,21 +848,28 @@ class Coordinator:
 
     async def _closed_loop(self, env: VecDroneDeliveryEnv) -> None:
         """Tick by tick: where the vehicles are, whether the world steps (``pacing``), and
-        the setpoints until the tick's end (``setpoints``)."""
+        the setpoints until the tick's end (``setpoints``). The world's work runs off the
+        event loop (:mod:`ceda.flight.world`) and may take ``compute_share`` of a tick; a
+        tick never waits longer for it (an overrun, docs/flight.md)."""
         log = self._log
-        assert log is not None
+        assert log is not None and self._worker is not None
         cfg, b = self.cfg, self.backend
-        pilot = Pilot(self.policy, self.n, self.condition.delay, cfg.horizon_steps)
         loop = _Loop(env, self._make_pacer(env))
         loop.intended = self.grid.cell_to_ne(loop.cells)
+        warm, self._warm = self._warm, None
+        if warm is not None:
+            loop.apply(warm)
         cap = cfg.max_ticks
         if cap is None:  # generous: the horizon, the delay fill and waits for the vehicles
             waits = 1 if cfg.pacing == "fixed" else 3
             cap = (1 + waits) * self.env_config.horizon + self.condition.delay + 100
         self._event("loop", delay=self.condition.delay, pacing=cfg.pacing)
         b.set_wind_cells(self._wind_cells(env))
+        # tick 0 where the vehicles are: after the warm-up, on fresh telemetry
+        await self._await_fresh(b.now())
         t0 = b.now()
         tick = 0
+        late = False
         flying_start = (
             cfg.pacing == "fixed" and cfg.fixed_start == "flying" and loop.pacer is not None
         )
@@ -754,6 +878,8 @@ class Coordinator:
                 # the cancellation of a Ctrl-C can be lost inside a library (grpc.aio's
                 # call task catches CancelledError); the flag is not
                 raise asyncio.CancelledError("interrupted")
+            if late:  # the loop was held up: the subscriptions get their turn first
+                await self._await_fresh(b.now())
             # ---- end of the previous tick: where the vehicles are
             tels = [self._tel(i) for i in range(self.n)]
             for i in self._flying():
@@ -766,32 +892,31 @@ class Coordinator:
                 break
             # ---- the world: its next moves (and the lookahead's steps), then whether the
             # vehicles execute the next step now
-            filling = False
-            loop.top_up_left = TOP_UP_PER_TICK
-            if not pilot.ready and not loop.front_done:
-                pilot.prepare(loop.obs, env)  # the first tick, and while the delay queue fills
-                filling = not pilot.ready
-                self._top_up(loop, pilot)
-                self._lead(loop, pilot, env)
-            loop.ready, loop.why = bool(loop.frames) or pilot.ready, "lag"
-            go = loop.ready and self._may_step(loop, pilot, tels)
+            until = t0 + (tick + cfg.compute_share) * cfg.tick_s
+            filling = await self._world_tick(loop, tick, warm, until)
+            loop.ready = bool(loop.frames) or (loop.pilot_ready and not self._worker.busy)
+            loop.why = "lag"
+            go = loop.ready and self._may_step(loop, tels)
             if go and flying_start:
                 # the world's clock starts as the vehicles pass their start cells
                 flying_start = False
-                await self._flying_start(loop, pilot)
+                await self._flying_start(loop)
                 t0 = b.now() - tick * cfg.tick_s
-            chosen = pilot.chosen.copy() if filling else np.full(self.n, -1, np.int64)
+                until = t0 + (tick + cfg.compute_share) * cfg.tick_s
+            chosen = loop.chosen.copy() if filling else np.full(self.n, -1, np.int64)
             applied = np.full(self.n, -1, np.int64)
-            if go:
-                frame = await self._execute_step(loop, pilot)
+            frame = await self._execute_step(loop, until) if go else None
+            if frame is not None:
                 chosen, applied = frame.chosen, frame.applied
-            elif loop.ready:
+            elif loop.ready or self._worker.busy:
+                # held for the vehicles (pace, lag), or waiting for the policy's next step
+                why = loop.why if loop.ready and not go else "policy"
                 log.wait_ticks += 1
-                log.held_why[loop.why] = log.held_why.get(loop.why, 0) + 1
+                log.held_why[why] = log.held_why.get(why, 0) + 1
             # ---- the vehicles, until the tick's end
             loop.pace_cap = self._pace_cap(loop, tels)
             deadline = t0 + (tick + 1) * cfg.tick_s
-            await self._command(loop, stepped=go, tick_start=t0 + tick * cfg.tick_s)
+            await self._command(loop, stepped=frame is not None, tick_start=t0 + tick * cfg.tick_s)
             log.intended.append(loop.intended)
             log.cells.append(loop.cells.copy())
             log.chosen.append(chosen)
@@ -802,12 +927,45 @@ class Coordinator:
                 log.reference.append(loop.pacer.positions(loop.pacer.s))
                 log.progress.append(loop.pacer.s - loop.pacer.k)
             tick += 1
-            if b.now() > deadline:
-                log.overruns += 1
+            late = b.now() > deadline
+            if late and b.now() > deadline + cfg.tick_s:
+                # more than a tick late: the clock moves on rather than making up the missed
+                # ticks back to back (the world would run ahead of its vehicles)
+                t0 = b.now() - tick * cfg.tick_s
+            self._count_overrun(late, loop.behind)
             await b.sleep_until(deadline)
         self._event(
             "loop_end", ticks=tick, env_steps=loop.executed, ahead=len(loop.frames), done=loop.done
         )
+
+    async def _world_tick(
+        self, loop: _Loop, tick: int, warm: WorldUpdate | None, until: float
+    ) -> bool:
+        """The world's work at the start of a tick: a job still running from an earlier
+        tick, else the next step's decision where none exists (the first tick, and while
+        the delay queue fills). True: that decision went into the delay queue."""
+        loop.top_up_left, loop.behind = TOP_UP_PER_TICK, False
+        assert self._worker is not None
+        if self._worker.busy:
+            if await self._collect(loop, until) is not None:
+                self._lead(loop)
+            return False
+        first = tick == 0 and warm is not None  # the warm-up made tick 0's decision
+        if (loop.pilot_ready and not first) or loop.front_done:
+            return False
+        update = await self._top_up(loop, until, prepare=not first)
+        if update is None:
+            return False
+        self._lead(loop)
+        return warm.filling if first else update.filling  # type: ignore[union-attr]
+
+    def _count_overrun(self, late: bool, behind: bool) -> None:
+        log = self._log
+        assert log is not None
+        for why, hit in (("late", late), ("policy", behind)):
+            if hit:
+                log.overrun_why[why] = log.overrun_why.get(why, 0) + 1
+        log.overruns += int(late or behind)
 
     def _make_pacer(self, env: VecDroneDeliveryEnv) -> Pacer | None:
         cfg = self.cfg
@@ -833,7 +991,7 @@ class Coordinator:
         pacer.reset(self.grid.cell_to_ne(env.state.pos[0]))
         return pacer
 
-    def _lead(self, loop: _Loop, pilot: Pilot, env: VecDroneDeliveryEnv) -> None:
+    def _lead(self, loop: _Loop) -> None:
         """The cells ahead of every drone, for the reference along its path: the world's
         own next cells where it has taken those steps (the lookahead), then the cells the
         pilot predicts beyond them (none past the end of the world's episode)."""
@@ -843,7 +1001,8 @@ class Coordinator:
         parts = [np.stack(known, axis=1).astype(np.float64)] if known else []
         predict = len(known) < h and not loop.front_done
         if predict:
-            parts.append(pilot.ahead(env))
+            assert loop.pred is not None  # every world job predicts while the episode runs
+            parts.append(loop.pred)
         elif not known:
             parts.append(loop.cells[:, None, :].astype(np.float64))
         ahead = np.concatenate(parts, axis=1)[:, : max(h, len(known))]
@@ -854,7 +1013,7 @@ class Coordinator:
         loop.caution = []
         if self.cfg.caution_speed_m_s > 0 and predict:
             # where the policy may decide anew beyond what the world has already decided
-            steps = pilot.decision_steps(env, pilot.ahead(env, hedge=False))
+            steps = loop.pred_steps
             loop.caution = [loop.pacer.k + len(known) + j for j in steps]
 
     def _record_tick_end(self, tels: list[Telemetry], loop: _Loop) -> None:
@@ -869,7 +1028,7 @@ class Coordinator:
         if self.on_tick is not None:
             self.on_tick(log.ticks, log)
 
-    def _may_step(self, loop: _Loop, pilot: Pilot, tels: list[Telemetry]) -> bool:
+    def _may_step(self, loop: _Loop, tels: list[Telemetry]) -> bool:
         """Does the world take its pending step at this tick (``pacing``)?"""
         cfg, log = self.cfg, self._log
         assert log is not None
@@ -892,7 +1051,7 @@ class Coordinator:
             loop.why = "lag"
             return False
         here = loop.intended
-        nxt = loop.frames[0].cells if loop.frames else pilot.next_cells(loop.env)
+        nxt = loop.frames[0].cells if loop.frames else loop.next_cells
         there = self.grid.cell_to_ne(nxt)
         e_step = e_hold = 0.0
         for i in np.flatnonzero(loop.tracked):
@@ -933,56 +1092,19 @@ class Coordinator:
             return None
         return cfg.tick_hz * max(0.0, (hi - lag) / (hi - lo))
 
-    def _world_step(self, loop: _Loop, pilot: Pilot) -> None:
-        """The world takes the pilot's pending moves (kept as a frame until the vehicles
-        execute it); the policy decides the next step's at once."""
-        env = loop.env
-        applied = pilot.due[0].copy() if pilot.due is not None else np.full(self.n, -1)
-        chosen = pilot.chosen.copy()
-        res = env.step(pilot.consume())
-        loop.obs = res.obs
-        s, t = env.state, int(env.state.t[0])
-        done = bool(res.info["episode_done"][0])
-        refresh = t % self.env_config.hazard_refresh == 0
-        loop.frames.append(
-            _Frame(
-                t=t,
-                cells=s.pos[0].copy(),
-                landed=s.landed[0].copy(),
-                chosen=chosen,
-                applied=applied,
-                done=done,
-                record=res.info["metrics"][0] if done else None,
-                wind=self._wind_cells(env) if refresh else None,
-                state=s.take(np.array([0])),
-            )
-        )
-        loop.front_done = done
-        if not done:
-            pilot.prepare(loop.obs, env)  # the next step's moves, known ahead
-
-    def _top_up(self, loop: _Loop, pilot: Pilot) -> None:
-        """Step the world towards ``lookahead_steps`` ahead of the vehicles, at most
-        ``TOP_UP_PER_TICK`` steps in a tick: the policy's calls take time, and a burst of
-        them at the start would hold up the setpoint stream (at 4x time, 0.6 s)."""
-        while (
-            len(loop.frames) < self.cfg.lookahead_steps
-            and loop.top_up_left > 0
-            and pilot.ready
-            and not loop.front_done
-        ):
-            loop.top_up_left -= 1
-            self._world_step(loop, pilot)
-
-    async def _execute_step(self, loop: _Loop, pilot: Pilot) -> _Frame:
-        """The vehicles execute the world's next step (taken now when there is no
-        lookahead): its landings, its wind, the reference's next control point."""
-        log = self._log
-        assert log is not None
-        if not loop.frames:
-            self._world_step(loop, pilot)
+    async def _execute_step(self, loop: _Loop, until: float) -> Frame | None:
+        """The vehicles execute the world's next step (taken now when there is none ahead):
+        its landings, its wind, the reference's next control point. None: that step is
+        not taken by ``until`` (the policy is late; the job runs on)."""
+        log, w = self._log, self._worker
+        assert log is not None and w is not None
+        if not loop.frames:  # no lookahead, or it ran dry: the world steps now
+            update = await self._top_up(loop, until, force=True)
+            if update is None:
+                return None
         frame = loop.frames.popleft()
-        self._top_up(loop, pilot)
+        if not w.busy and not loop.front_done and self._room(loop) > 0:
+            await self._top_up(loop, until)  # if late, its frames come at a later tick
         loop.executed = frame.t
         self._executed = frame.state
         if frame.done:
@@ -998,7 +1120,7 @@ class Coordinator:
         if loop.pacer is not None:
             loop.pacer.commit(loop.intended, loop.pacer.ahead[:, 1:])
         if not loop.done:
-            self._lead(loop, pilot, loop.env)
+            self._lead(loop)
         return frame
 
     async def _command(self, loop: _Loop, stepped: bool, tick_start: float) -> None:
@@ -1058,7 +1180,7 @@ class Coordinator:
             )
         )
 
-    async def _flying_start(self, loop: _Loop, pilot: Pilot) -> None:
+    async def _flying_start(self, loop: _Loop) -> None:
         """The fixed world's clock starts as every vehicle passes its start cell at the
         world's pace: each backs off opposite to its first move (as far as it needs to reach
         one cell per tick, over free cells, clear of the other drones' run-ups, else as far
@@ -1067,10 +1189,13 @@ class Coordinator:
         pass. Nothing here is measured: the world has not started (docs/flight.md)."""
         cfg, b, pacer, env = self.cfg, self.backend, loop.pacer, loop.env
         assert pacer is not None
-        # the world's first steps, known before its clock starts (the vehicles hover)
+        # the world's first steps, known before its clock starts (the vehicles hover;
+        # nothing waits on a deadline before the clock runs)
+        if await self._collect(loop, None) is not None:
+            self._lead(loop)
         loop.top_up_left = cfg.lookahead_steps
-        self._top_up(loop, pilot)
-        self._lead(loop, pilot, env)
+        await self._top_up(loop, None)
+        self._lead(loop)
         try:
             prof = RunUpProfile(
                 cfg.tick_hz,
@@ -1084,7 +1209,7 @@ class Coordinator:
             assert self._log is not None
             self._log.start = ["standing"] * self.n
             return
-        first = loop.frames[0].cells if loop.frames else pilot.next_cells(env)
+        first = loop.frames[0].cells if loop.frames else loop.next_cells
         dirs = np.where(loop.tracked[:, None], first - loop.cells, 0)
         p = self.env_config.view_radius
         h, w = self.env_config.height, self.env_config.width
@@ -1106,6 +1231,7 @@ class Coordinator:
             run_up_m=[round(float(x) * cfg.cell_size_m, 2) for x in lengths],
             duration_s=round(prof.duration, 2),
         )
+        await self._await_fresh(b.now())  # the failsafe reads telemetry next
         await self._fly_legs(back)
         await self._settle_at(back, "back off for the flying start", "run_up_not_still")
         pacer.profile = prof

@@ -346,6 +346,9 @@ class MavsdkBackend(FlightBackend):
             mode=self._mode[i],
         )
 
+    def sample_time(self, i: int) -> float | None:
+        return None if self._pos[i] is None else self._pos_time[i]
+
     def flight_mode(self, i: int) -> str:
         return self._mode[i]
 
