@@ -678,8 +678,8 @@ def test_the_fixed_world_starts_flying_its_vehicles_pass_the_start_at_its_pace()
     co = Coordinator(be, make_policy("smart_edf"), cfg, parse_condition("nominal"), flight)
     run = co._flying_start
 
-    async def watched(loop, pilot):
-        await run(loop, pilot)
+    async def watched(loop):
+        await run(loop)
         seen["speed"] = [math.hypot(v.vn, v.ve) for v in be.vehicles]
         starts = GridFrame().cell_to_ne(np.asarray(cfg.starts))
         seen["off"] = [

@@ -190,8 +190,8 @@ def fly_cmd(
         run = _setup(opts)
     except (CedaError, ValueError) as exc:
         fail(exc)
-    results = _fly(run, episodes, quiet)
-    _report(run, results, opts)
+    results, status = _fly(run, episodes, quiet)
+    _report(run, results, opts, status)
 
 
 def _setup(o: dict[str, Any]) -> dict[str, Any]:
@@ -296,29 +296,45 @@ def _flight_config(o: dict[str, Any]) -> Any:
     )
 
 
-def _fly(run: dict[str, Any], episodes: int, quiet: bool) -> dict[str, Any]:
-    """Every condition's episodes; Ctrl-C lands the vehicles and exits 130."""
+def _fmt(value: Any, spec: str, unit: str = "") -> str:
+    """``value`` formatted, or "n/a" where it is missing (an episode that flew no ticks)."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "n/a"
+    return f"{value:{spec}}{unit}"
+
+
+def _progress_line(cond: Any, i: int, episodes: int, log: Any, roster: int) -> str:
+    s = log.summary()
+    tm, tx = s["tracking_mean_m"], s["tracking_max_m"]
+    track = f"{_fmt(tm, '.2f')} / {_fmt(tx, '.2f')} m" if tm is not None else "n/a"
+    held = _fmt(s["held"], ".0%")
+    # delivered out of the patients that appeared (the roster's rest never spawned)
+    line = (
+        f"{cond.name} episode {i + 1}/{episodes} (seed {log.seed}): delivered "
+        f"{_fmt(s.get('delivered'), 'd')} of {_fmt(s.get('spawned'), 'd')} spawned "
+        f"(roster {roster}), eta {_fmt(s.get('eta'), '.3f')}, "
+        f"collisions {_fmt(s['collisions'], 'd')}, tracking mean/max {track}, held {held}, "
+        f"{s['ticks']} ticks in {s['wall_s']:.1f} s"
+    )
+    if s["overruns"]:
+        why = ", ".join(f"{k} {v}" for k, v in sorted(s["overrun_why"].items()))
+        line += f", overruns {s['overruns']} ({why})"
+    if s["aborted"]:
+        line += f"; ABORTED: {s['aborted']}"
+    return line
+
+
+def _fly(run: dict[str, Any], episodes: int, quiet: bool) -> tuple[dict[str, Any], str]:
+    """Every condition's episodes, and how the run ended (completed, aborted or
+    interrupted); Ctrl-C lands the vehicles, and the record is still written."""
     from ceda.errors import CedaError
     from ceda.flight import report
 
     env_cfg = run["env"]
 
     def progress(cond: Any, i: int, log: Any) -> None:
-        if quiet:
-            return
-        s = log.summary()
-        tm, tx = s["tracking_mean_m"], s["tracking_max_m"]
-        track = f"{tm:.2f} / {tx:.2f} m" if tm is not None else "n/a"
-        held = s["wait_ticks"] / max(1, s["ticks"])
-        line = (
-            f"{cond.name} episode {i + 1}/{episodes} (seed {log.seed}): delivered "
-            f"{s['delivered']}/{env_cfg.num_patients}, eta {s['eta']:.3f}, "
-            f"collisions {s['collisions']}, tracking mean/max {track}, held {held:.0%}, "
-            f"{s['ticks']} ticks in {s['wall_s']:.1f} s"
-        )
-        if s["aborted"]:
-            line += f"; ABORTED: {s['aborted']}"
-        typer.echo(line)
+        if not quiet:
+            typer.echo(_progress_line(cond, i, episodes, log, env_cfg.num_patients))
 
     results: dict[str, Any] = {}
     interrupted = threading.Event()
@@ -360,15 +376,17 @@ def _fly(run: dict[str, Any], episodes: int, quiet: bool) -> dict[str, Any]:
             raise KeyboardInterrupt
     except (KeyboardInterrupt, asyncio.CancelledError):
         typer.secho(_interrupted(results, env_cfg.num_drones), fg=typer.colors.RED, err=True)
-        raise typer.Exit(130) from None
+        return results, "interrupted"  # the record is written, then exit 130
     except CedaError as exc:  # a flight that could not start (no vehicle, ...)
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(1) from None
-    return results
+    aborted = any(log.aborted for logs in results.values() for log in logs)
+    return results, "aborted" if aborted else "completed"
 
 
-def _report(run: dict[str, Any], results: dict[str, Any], o: dict[str, Any]) -> None:
-    """The table, the JSON, the figures; exit 1 if an episode was aborted."""
+def _report(run: dict[str, Any], results: dict[str, Any], o: dict[str, Any], status: str) -> None:
+    """The table, the JSON, the figures, whatever ``status`` the run ended with (completed,
+    aborted, interrupted); then exit 1 if an episode was aborted, 130 if interrupted."""
     from ceda.env.core import VecDroneDeliveryEnv
     from ceda.flight import report
 
@@ -378,6 +396,8 @@ def _report(run: dict[str, Any], results: dict[str, Any], o: dict[str, Any]) -> 
     meta: dict[str, Any] = {
         key: o[key] for key in ("backend", "policy", "scenario", "seed", "episodes", "sweep")
     }
+    meta["status"] = status
+    meta["conditions_not_flown"] = [c.name for c in conds if not results.get(c.name)]
     meta["overrides"] = list(o["set_"] or [])
     if o["backend"] == "mavsdk":
         meta.update(urls=be.urls, frame=o["frame"], speed_factor=o["speed_factor"])
@@ -385,21 +405,28 @@ def _report(run: dict[str, Any], results: dict[str, Any], o: dict[str, Any]) -> 
         meta["tracking_bound"] = report.tracking_bounds(results, env_cfg, flight)
         for name, b in meta["tracking_bound"].items():
             typer.echo(
-                f"{name}: tracking lower bound (mean, certified) {b['mean_dual_m']:.2f} m "
-                f"(best trajectory found {b['mean_primal_m']:.2f} m)"
+                f"{name}: tracking lower bound (mean, certified) "
+                f"{_fmt(b['mean_dual_m'], '.2f', ' m')} (best trajectory found "
+                f"{_fmt(b['mean_primal_m'], '.2f', ' m')}, {b['episodes']} episodes with ticks)"
             )
+    # the record first: it is what a second Ctrl-C must not cost
     payload = report.results_payload(results, conds, meta, env_cfg, flight)
-    typer.echo(f"wrote {report.write_json(out / 'flight.json', payload)}")
-    p = env_cfg.view_radius
-    world = VecDroneDeliveryEnv(1, env_cfg, seed=[o["seed"]], autoreset=False)
-    obstacles = world.state.obstacles[0, p : p + env_cfg.height, p : p + env_cfg.width]
-    try:
-        paths = report.write_figures(results, env_cfg, flight, o["figures"] or out, obstacles)
-        typer.echo("wrote " + ", ".join(str(q) for q in paths))
-    except ImportError as exc:
-        typer.echo(f"figures skipped (install the plots extra: {exc})")
+    typer.echo(f"wrote {report.write_json(out / 'flight.json', payload)} ({status})")
+    if not any(results.values()):
+        typer.echo("figures skipped (no episode flew)")
+    else:
+        p = env_cfg.view_radius
+        world = VecDroneDeliveryEnv(1, env_cfg, seed=[o["seed"]], autoreset=False)
+        obstacles = world.state.obstacles[0, p : p + env_cfg.height, p : p + env_cfg.width]
+        try:
+            paths = report.write_figures(results, env_cfg, flight, o["figures"] or out, obstacles)
+            typer.echo("wrote " + ", ".join(str(q) for q in paths))
+        except ImportError as exc:
+            typer.echo(f"figures skipped (install the plots extra: {exc})")
     if o["trajectories"]:
         typer.echo(f"wrote {report.write_trajectories(out / 'trajectories.npz', results)}")
+    if status == "interrupted":
+        raise typer.Exit(130)
     aborted = [log.aborted for logs in results.values() for log in logs if log.aborted]
     if aborted:
         typer.secho(f"aborted: {aborted[0]}", fg=typer.colors.RED, err=True)
