@@ -143,6 +143,116 @@ def test_two_test_vehicles_fly_a_short_episode_through_mavsdk(rig):
     assert np.array_equal(log.arrays()["cells"], ref.arrays()["cells"])
 
 
+class _Slow:
+    """Smart EDF with its calls slowed by a wall-clock sleep (the first one by ``first_s``,
+    every later one by ``every_s``): a policy loading its network, or one that stalls.
+    The sleep releases the GIL, as a network's forward pass or a solver would."""
+
+    name = "slow_smart_edf"
+
+    def __init__(self, first_s: float = 0.0, every_s: float = 0.0) -> None:
+        self.inner, self.first_s, self.every_s, self.calls = (
+            make_policy("smart_edf"),
+            first_s,
+            every_s,
+            0,
+        )
+
+    def reset(self, env, worlds=None) -> None:
+        self.inner.reset(env, worlds)
+
+    def act(self, obs, env):
+        time.sleep(self.first_s if self.calls == 0 else self.every_s)
+        self.calls += 1
+        return self.inner.act(obs, env)
+
+
+def _unflown_record(cfg: EnvConfig, seed: int, steps: int) -> dict:
+    """Smart EDF's world stepped ``steps`` times without vehicles, scored as it stands."""
+    from ceda.env.core import VecDroneDeliveryEnv
+    from ceda.env.metrics import episode_record
+
+    policy = make_policy("smart_edf")
+    env = VecDroneDeliveryEnv(1, cfg, seed=[seed], autoreset=False)
+    policy.reset(env)
+    obs = env.observations
+    for _ in range(steps):
+        obs = env.step(policy.act(obs, env)).obs
+    return episode_record(cfg, env.state.take(np.array([0])), 0)
+
+
+def _fly_rig(rig: Rig, policy, fc: FlightConfig, seed: int = 0):
+    async def main():
+        await rig.backend.connect()
+        co = Coordinator(rig.backend, policy, rig.cfg, None, fc)
+        try:
+            return await co.run_episode(seed)
+        finally:
+            await rig.backend.close()
+
+    return asyncio.run(main())
+
+
+def _events(log) -> list[str]:
+    return [e["event"] for e in log.events]
+
+
+def test_a_slow_first_decision_flies_the_fixed_world_without_a_failsafe(rig):
+    """Issue 28: on PX4 the first call of a process (2.2 s) blocked the event loop, and the
+    flying start then read the stale samples as lost telemetry. Here it takes 3 s (12 s of
+    simulated time, six telemetry timeouts)."""
+    fc = _flight(max_ticks=30, pacing="fixed", stream_hz=10.0)
+    policy = _Slow(first_s=3.0)
+    log = _fly_rig(rig, policy, fc)
+    assert log.aborted is None and log.failsafes == [], log.aborted
+    names = _events(log)
+    # the first decision was made before arming, and took its 3 s there
+    warm = next(e for e in log.events if e["event"] == "warm_up_done")
+    assert names.index("warm_up_done") < names.index("arm") and warm["wall_s"] >= 3.0
+    assert log.start == ["full", "full"] and log.ticks == 30
+    executed = int(log.arrays()["env_step"][-1])
+    assert executed >= 25  # the world kept its 4 Hz (a tick may wait for a late step)
+    assert log.record == _unflown_record(rig.cfg, 0, executed)
+    assert all(v.vehicle.on_ground and not v.vehicle.armed for v in rig.vehicles)
+
+
+def test_a_policy_that_stalls_every_call_is_reported_as_overruns_not_lost_telemetry(rig):
+    # every decision takes 0.15 s wall: 0.6 s simulated, 2.4 ticks
+    fc = _flight(max_ticks=24, pacing="fixed", stream_hz=10.0)
+    log = _fly_rig(rig, _Slow(every_s=0.15), fc)
+    assert log.aborted is None and log.failsafes == [], log.aborted
+    assert "telemetry" not in " ".join(str(e) for e in log.events if e["event"] == "failsafe")
+    # the ticks went on without the policy: the world waited for its steps, and said so
+    assert log.overrun_why.get("policy", 0) >= 5 and log.held_why.get("policy", 0) >= 5
+    assert log.overruns >= log.overrun_why["policy"]
+    executed = int(log.arrays()["env_step"][-1])
+    assert executed < log.ticks
+    assert log.record == _unflown_record(rig.cfg, 0, executed)  # later, never different
+    s = log.summary()
+    assert s["overrun_why"]["policy"] == log.overrun_why["policy"]
+    assert s["vehicles_down"] == [True, True]
+
+
+def test_the_standing_start_tracks_like_the_kinematic_backend_after_a_slow_first_decision(rig):
+    """Issue 28: tick 0 was taken before the slow first call, so the overdue ticks ran back
+    to back and the world ran ahead of vehicles standing still (13-16 m on PX4, 7.5 m on
+    the kinematic backend); here that would be 12 s of ticks at once. The clock now starts
+    after the warm-up, with the vehicles on their cells: the first ticks (the world 6 m
+    on at 8 m/s) match the kinematic backend within 0.5 m. The maximum (ticks 5-10, at
+    8 m/s) also carries the MAVLink link's latency, which this loaded two-core machine at
+    4x time puts at 0.3-1.4 m (0.4 m before issue 28 with a warm policy, at 2x): bounded
+    at 1.5 m."""
+    fc = _flight(max_ticks=30, pacing="fixed", fixed_start="standing", stream_hz=10.0)
+    log = _fly_rig(rig, _Slow(first_s=3.0), fc)
+    assert log.aborted is None, log.aborted
+    kin = KinematicBackend(fc.grid, rig.cfg.zones)
+    ref = asyncio.run(Coordinator(kin, make_policy("smart_edf"), rig.cfg, None, fc).run_episode(0))
+    got, want = log.error_array(), ref.error_array()
+    assert abs(np.nanmax(got[:3]) - np.nanmax(want[:3])) <= 0.5, (got[:3], want[:3])
+    assert abs(np.nanmax(got) - np.nanmax(want)) <= 1.5, (np.nanmax(got), np.nanmax(want))
+    assert log.arrays()["env_step"][:3].tolist() == [1, 2, 3]  # one step a tick, from tick 0
+
+
 def test_silent_vehicle_triggers_hold_then_land(rig):
     fc = _flight()
 

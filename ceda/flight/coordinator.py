@@ -92,6 +92,11 @@ START_STEPS = 20  # "after the start": once the vehicles have executed this many
 REPOSITION_SPEED_M_S = 4.0  # the streamed legs to the start cells
 REPOSITION_ACCEL_M_S2 = 2.0
 RUN_UP_CLEARANCE_M = 2.0  # a flying start's run-up keeps one cell from every other drone's
+# the fixed world's standing start: tick 0 once every vehicle is this near its start cell
+# and this still, or after START_SETTLE_S at the latest (PX4 hovers 0.2-0.3 m RMS off)
+START_TOLERANCE_M = 0.3
+START_STILL_M_S = 0.15
+START_SETTLE_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -791,6 +796,31 @@ class Coordinator:
         if wobbling:
             self._event(not_still, speeds_m_s=wobbling)
 
+    async def _stand_on(self, target: np.ndarray) -> None:
+        """The fixed world's standing start: wait (at most ``START_SETTLE_S``) until every
+        vehicle is on its start cell (``target``, ``[N, 2]``) and still. The world's first
+        steps come at 8 m/s, so where a vehicle is at tick 0 is most of its first errors: a
+        vehicle accepted by the reposition's 0.5 m while coasting back would start ahead
+        of its cell (issue 28: backends then disagreed by 0.4 m on the start's error)."""
+        b, end = self.backend, self.backend.now() + START_SETTLE_S
+        while True:
+            tels = [self._tel(i) for i in range(self.n)]
+            off = [
+                math.hypot(t.north - target[i, 0], t.east - target[i, 1])
+                for i, t in enumerate(tels)
+            ]
+            speed = [math.hypot(t.vn, t.ve) for t in tels]
+            if max(off) <= START_TOLERANCE_M and max(speed) <= START_STILL_M_S:
+                return
+            if b.now() >= end:
+                self._event(
+                    "start_not_settled",
+                    off_m=[round(x, 2) for x in off],
+                    speeds_m_s=[round(x, 2) for x in speed],
+                )
+                return
+            await b.sleep(self.cfg.poll_s)
+
     async def _fly_legs(self, target: np.ndarray) -> None:
         """Stream every vehicle a straight leg to ``target`` (``[N, 2]`` north, east) with a
         trapezoidal speed and its velocity and acceleration feed-forward (the drag's
@@ -865,14 +895,16 @@ class Coordinator:
             cap = (1 + waits) * self.env_config.horizon + self.condition.delay + 100
         self._event("loop", delay=self.condition.delay, pacing=cfg.pacing)
         b.set_wind_cells(self._wind_cells(env))
+        flying_start = (
+            cfg.pacing == "fixed" and cfg.fixed_start == "flying" and loop.pacer is not None
+        )
+        if cfg.pacing == "fixed" and not flying_start:
+            await self._stand_on(loop.intended)
         # tick 0 where the vehicles are: after the warm-up, on fresh telemetry
         await self._await_fresh(b.now())
         t0 = b.now()
         tick = 0
         late = False
-        flying_start = (
-            cfg.pacing == "fixed" and cfg.fixed_start == "flying" and loop.pacer is not None
-        )
         while True:
             if self.stop is not None and self.stop():
                 # the cancellation of a Ctrl-C can be lost inside a library (grpc.aio's
