@@ -21,6 +21,7 @@ from ceda.experiments.evaluate import run_episodes
 from ceda.flight import (
     Coordinator,
     DelayQueue,
+    FlightBackend,
     FlightConfig,
     GridFrame,
     KinematicBackend,
@@ -333,6 +334,53 @@ def test_lost_telemetry_holds_then_lands_everything():
     # vehicle landings are reported from telemetry only: drone 1 said nothing any more
     assert log.vehicles_down == [True, None] and log.summary()["vehicles_landed"] == 0.5
     assert log.record is not None and log.record["steps"] < 800
+
+
+class _Stalling:
+    """Smart EDF whose calls from the ``after``-th on block until released."""
+
+    name = "stalling_smart_edf"
+
+    def __init__(self, after: int) -> None:
+        import threading
+
+        self.inner, self.after, self.calls = make_policy("smart_edf"), after, 0
+        self.release = threading.Event()
+
+    def reset(self, env, worlds=None) -> None:
+        self.inner.reset(env, worlds)
+
+    def act(self, obs, env):
+        self.calls += 1
+        if self.calls >= self.after:
+            self.release.wait(30.0)
+        return self.inner.act(obs, env)
+
+
+def test_a_stalled_policy_is_a_failsafe_and_the_ticks_go_on_meanwhile():
+    # a backend that waits for the world's work only until the tick's share, on the
+    # simulated clock: the stalled decision runs on in its thread while the ticks go on
+    class Impatient(KinematicBackend):
+        wait_done = FlightBackend.wait_done
+
+    cfg = EnvConfig()
+    fc = FlightConfig(pacing="fixed", decision_timeout_s=2.0)
+    be = Impatient(fc.grid, cfg.zones)
+    policy = _Stalling(after=12)
+    co = Coordinator(be, policy, cfg, parse_condition("nominal"), fc)
+    try:
+        log = asyncio.run(co.run_episode(0))
+    finally:
+        policy.release.set()
+    assert log.failsafes[0]["kind"] == "policy_stalled", log.aborted
+    assert "the policy has not decided for" in log.aborted
+    # the lookahead's frames were flown, then the world waited for the policy, counted
+    assert log.overrun_why["policy"] >= 2 * fc.tick_hz and log.held_why["policy"] >= 1
+    assert [e["drone"] for e in log.events if e["event"] == "failsafe_land"] == [0, 1]
+    assert log.vehicles_down == [True, True]
+    # 11 decisions came: the vehicles flew the world's first 10 steps (the 11th is in the
+    # job stalled on the 12th decision), and the record is the world's after them
+    assert int(log.arrays()["env_step"][-1]) == 10 == log.record["steps"]
 
 
 def test_offboard_rejection_lands_everything(monkeypatch):

@@ -43,10 +43,18 @@ landing zone at stacked heights (drone ``i`` at ``altitude + 2 i`` m, so the ret
 cannot meet) and land; a drone whose world battery is empty lands where it is. None of
 this counts in the world's metrics.
 
+**Off the event loop.** The policy's decisions, the world's steps and the path
+prediction run in one worker thread (:mod:`ceda.flight.world`), in order; a tick waits
+for them at most ``compute_share`` of its length and otherwise goes on without them (an
+overrun). Tick 0's decision is made before arming (the warm-up), and telemetry is awaited
+fresh after long waits before a failsafe judges its age (docs/flight.md, "The control
+loop never waits").
+
 **Failsafes.** Telemetry older than ``telemetry_timeout_s`` from any vehicle that is
 flying: every vehicle is commanded to hold, then after ``hold_before_land_s`` to land (the
 world can no longer be kept consistent with that vehicle). A rejected offboard switch, a
-refused command or any other exception: every vehicle is commanded to land at once.
+refused command, a decision not made after ``decision_timeout_s`` or any other
+exception: every vehicle is commanded to land at once.
 Cancellation (Ctrl-C): every vehicle is commanded to land before the cancellation goes
 on. Each failsafe is reported in the episode log; the episode is marked ``aborted``.
 """
