@@ -4,6 +4,7 @@ two MAVLink test vehicles (ceda.flight.sitl) on loopback, time-compressed 4x."""
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import os
 import shutil
@@ -474,6 +475,10 @@ def test_ctrl_c_to_the_process_group_lands_the_vehicles(tmp_path):
         assert v.vehicle.on_ground and not v.vehicle.armed
     assert "drone 0 on the ground, disarmed" in text and "drone 1 on the ground" in text, text
     assert not _servers_on([grpc, grpc + 1])  # and the servers were stopped afterwards
+    # and the record of the interrupted run was written (issue 28)
+    data = json.loads((tmp_path / "flight.json").read_text())
+    assert data["status"] == "interrupted"
+    assert data["conditions"]["nominal"]["episodes"][0]["status"] == "interrupted"
 
 
 def test_no_vehicle_is_a_clear_error_and_leaves_no_server(tmp_path):
