@@ -1,5 +1,6 @@
 """The mavsdk backend end to end: real MAVSDK-Python 3.x (its bundled mavsdk_server) flies
-two MAVLink test vehicles (ceda.flight.sitl) on loopback, time-compressed 4x."""
+two (and four: incident_clusters) MAVLink test vehicles (ceda.flight.sitl) on loopback,
+time-compressed 4x."""
 
 from __future__ import annotations
 
@@ -58,21 +59,27 @@ def _flight(**kw) -> FlightConfig:
 
 
 class Rig:
-    """Two test vehicles on free ports and a MavsdkBackend connected to them."""
+    """A test vehicle per drone of ``cfg`` (default two) on free ports, vehicle ``i`` system
+    ``i + 1`` as PX4 instance ``i``, and a MavsdkBackend for them (``urls``: the links in
+    another order)."""
 
-    def __init__(self, frame: str = "lz") -> None:
-        self.cfg = EnvConfig()
+    def __init__(
+        self, frame: str = "lz", cfg: EnvConfig | None = None, order: list[int] | None = None
+    ) -> None:
+        self.cfg = cfg or EnvConfig()
+        n = self.cfg.num_drones
         grid = _flight().grid
-        self.ports = [_free_port(socket.SOCK_DGRAM) for _ in range(2)]
-        self.grpc = [_free_port(socket.SOCK_STREAM) for _ in range(2)]
+        self.ports = [_free_port(socket.SOCK_DGRAM) for _ in range(n)]
+        self.grpc = [_free_port(socket.SOCK_STREAM) for _ in range(n)]
         home = grid.cell_to_ne(np.array(self.cfg.zones))  # each vehicle boots on its zone
         self.vehicles: list[TestVehicle] = start_test_vehicles(
-            2, ports=self.ports, speed_factor=SPEED, home_ne=[tuple(h) for h in home]
+            n, ports=self.ports, speed_factor=SPEED, home_ne=[tuple(h) for h in home]
         )
+        links = [self.ports[k] for k in (order or range(n))]
         self.backend = MavsdkBackend(
             grid,
             self.cfg.zones,
-            urls=[f"udpin://0.0.0.0:{p}" for p in self.ports],
+            urls=[f"udpin://0.0.0.0:{p}" for p in links],
             grpc_ports=self.grpc,
             frame=frame,
             speed_factor=SPEED,
@@ -90,6 +97,15 @@ def rig():
     r = Rig()
     yield r
     if r.backend._systems:  # a test that failed before closing it
+        asyncio.run(r.backend.close())
+    r.close()
+
+
+@pytest.fixture
+def rig4():
+    r = Rig(cfg=EnvConfig.scenario("incident_clusters"))  # N = 4, a zone in every corner
+    yield r
+    if r.backend._systems:
         asyncio.run(r.backend.close())
     r.close()
 
@@ -142,6 +158,75 @@ def test_two_test_vehicles_fly_a_short_episode_through_mavsdk(rig):
     ref = asyncio.run(Coordinator(kin, make_policy("smart_edf"), rig.cfg, None, fc).run_episode(0))
     assert log.record == ref.record
     assert np.array_equal(log.arrays()["cells"], ref.arrays()["cells"])
+
+
+def test_four_test_vehicles_fly_incident_clusters_in_altitude_layers(rig4):
+    """Issue 28, item 4: one mavsdk_server per vehicle on ports derived per instance, each
+    link's vehicle the system its drone expects, the loop flown in altitude layers (1 m
+    apart beyond two drones), the same record as the kinematic backend."""
+    fc = _flight(max_ticks=20, pacing="fixed", stream_hz=10.0)
+    log = _fly_rig(rig4, make_policy("smart_edf"), fc)
+    assert log.aborted is None, log.events
+    assert log.ticks == 20
+    assert rig4.backend.system_ids == [1, 2, 3, 4]  # read from each link's HEARTBEAT
+    for i, v in enumerate(rig4.vehicles):
+        assert v.vehicle.on_ground and not v.vehicle.armed, i
+        assert math.hypot(v.vehicle.n, v.vehicle.e) < 1.0, i  # on its own zone
+        assert not v.errors and v.setpoints_received > 40, i
+        assert np.diff(np.array(v.setpoint_times)).max() < 0.5, i
+    takeoff = next(e for e in log.events if e["event"] == "takeoff")
+    assert takeoff["layers_m"] == [2.5, 3.5, 4.5, 5.5]
+    heights = log.arrays()["actual"][:, :, 2]  # above each vehicle's own ground reading
+    assert np.allclose(heights.mean(axis=0), takeoff["layers_m"], atol=0.3), heights.mean(0)
+    assert np.diff(heights, axis=1).min() > 0.5  # every tick: each drone above the last
+    kin = KinematicBackend(fc.grid, rig4.cfg.zones)
+    ref = asyncio.run(Coordinator(kin, make_policy("smart_edf"), rig4.cfg, None, fc).run_episode(0))
+    assert log.record == ref.record
+    assert np.array_equal(log.arrays()["cells"], ref.arrays()["cells"])
+
+
+def test_a_link_to_another_vehicle_is_refused_before_anything_flies():
+    # drones 0 and 1 given each other's links: vehicle 2 would fly to drone 0's zone
+    r = Rig(order=[1, 0])
+    try:
+        from ceda.flight.backends import FlightError
+
+        with pytest.raises(FlightError, match="is MAVLink system 2, expected 1"):
+            asyncio.run(r.backend.connect())
+        assert all(CMD_COMPONENT_ARM_DISARM not in _commands(v) for v in r.vehicles)
+    finally:
+        asyncio.run(r.backend.close())
+        r.close()
+
+
+def test_a_port_in_use_is_named_before_any_server_starts():
+    from ceda.flight.backends import FlightError
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("0.0.0.0", 0))
+        port = taken.getsockname()[1]
+        backend = MavsdkBackend(
+            _flight().grid,
+            EnvConfig().zones,
+            urls=[f"udpin://0.0.0.0:{_free_port(socket.SOCK_DGRAM)}", f"udpin://0.0.0.0:{port}"],
+            grpc_ports=[_free_port(socket.SOCK_STREAM), _free_port(socket.SOCK_STREAM)],
+        )
+        with pytest.raises(FlightError, match=f"drone 1: UDP port {port} of .* is in use"):
+            asyncio.run(backend.connect())
+    assert backend._servers == []
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        grpc = server.getsockname()[1]
+        backend = MavsdkBackend(
+            _flight().grid,
+            EnvConfig().zones,
+            grpc_ports=[_free_port(socket.SOCK_STREAM), grpc],
+            urls=[f"udpin://0.0.0.0:{_free_port(socket.SOCK_DGRAM)}" for _ in range(2)],
+        )
+        with pytest.raises(FlightError, match=f"drone 1: gRPC port {grpc} is in use"):
+            asyncio.run(backend.connect())
+    assert backend._servers == []
 
 
 class _Slow:

@@ -69,7 +69,14 @@ SetOpt = Annotated[
 ]
 AltitudeOpt = Annotated[float, typer.Option(help="Flight height above ground (m).")]
 AltitudeStepOpt = Annotated[
-    float, typer.Option(help="Drone i flies at --altitude + i x this (m): 3-D separation.")
+    float | None,
+    typer.Option(
+        help="Altitude layers: drone i flies at --altitude + i x this (m), 0 (one shared "
+        "altitude) or in [0.5, 20]; default 0 for up to 2 drones, 1 beyond."
+    ),
+]
+MaxAltitudeOpt = Annotated[
+    float, typer.Option(help="No layer and no return leg above this (m above ground).")
 ]
 BoundOpt = Annotated[
     bool,
@@ -133,6 +140,20 @@ FrameOpt = Annotated[
     str, typer.Option(help="mavsdk: lz | shared | home (where each vehicle's origin is).")
 ]
 GrpcOpt = Annotated[int, typer.Option(help="mavsdk: gRPC port of drone 0's mavsdk_server (i: +i).")]
+MavlinkPortOpt = Annotated[
+    int,
+    typer.Option(
+        help="mavsdk: UDP port drone 0's link listens on (i: +i; PX4 SITL instance i sends to "
+        "14540 + i). Or give --url per drone."
+    ),
+]
+SysidsOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="mavsdk: MAVLink system id expected on each drone's link, comma-separated "
+        "(default 1,2,...: PX4 SITL instance i is system i + 1); 'any' skips the check."
+    ),
+]
 TelemetryOpt = Annotated[
     float, typer.Option(help="Failsafe: telemetry older than this (s) -> hold, land.")
 ]
@@ -156,7 +177,8 @@ def fly_cmd(
     scenario: ScenarioOpt = "baseline",
     set_: SetOpt = None,
     altitude: AltitudeOpt = 5.0,
-    altitude_step: AltitudeStepOpt = 0.0,
+    altitude_step: AltitudeStepOpt = None,
+    max_altitude: MaxAltitudeOpt = 50.0,
     bound: BoundOpt = False,
     cell_size: CellSizeOpt = 2.0,
     origin: OriginOpt = "0,0",
@@ -171,6 +193,8 @@ def fly_cmd(
     speed_factor: SpeedFactorOpt = 1.0,
     frame: FrameOpt = "lz",
     grpc_port: GrpcOpt = 50051,
+    mavlink_port: MavlinkPortOpt = 14540,
+    sysids: SysidsOpt = None,
     telemetry_timeout: TelemetryOpt = 1.0,
     figures: FiguresOpt = None,
     trajectories: TrajectoriesOpt = False,
@@ -226,6 +250,8 @@ def _setup(o: dict[str, Any]) -> dict[str, Any]:
             ("--url", "url", None),
             ("--speed-factor", "speed_factor", 1.0),
             ("--frame", "frame", "lz"),
+            ("--mavlink-port", "mavlink_port", 14540),
+            ("--sysids", "sysids", None),
         ):
             if o[key] not in (default, []):
                 raise CedaError(f"{opt} {o[key]!r} applies to --backend mavsdk only")
@@ -239,21 +265,12 @@ def _setup(o: dict[str, Any]) -> dict[str, Any]:
                 f"{horizon} steps (env.horizon)"
             )
     flight = _flight_config(o)
+    flight.check_fleet(env_cfg.num_drones)
     pol = resolve_policy(o["policy"], env_cfg)
     if o["backend"] == "kinematic":
         be: Any = KinematicBackend(flight.grid, env_cfg.zones)
     else:
-        from ceda.flight.mavsdk_backend import MavsdkBackend, import_mavsdk
-
-        import_mavsdk()
-        be = MavsdkBackend(
-            flight.grid,
-            env_cfg.zones,
-            urls=o["url"] or None,
-            grpc_base_port=o["grpc_port"],
-            frame=o["frame"],
-            speed_factor=o["speed_factor"],
-        )
+        be = _mavsdk_backend(o, flight, env_cfg)
     return {
         "conds": conds,
         "env": env_cfg,
@@ -262,6 +279,47 @@ def _setup(o: dict[str, Any]) -> dict[str, Any]:
         "backend": be,
         "seed": o["seed"],
     }
+
+
+def _mavsdk_backend(o: dict[str, Any], flight: Any, env_cfg: Any) -> Any:
+    """One mavsdk_server per drone, its MAVLink and gRPC ports derived from drone 0's."""
+    from ceda.errors import CedaError
+    from ceda.flight.mavsdk_backend import (
+        DEFAULT_BASE_PORT,
+        MavsdkBackend,
+        default_urls,
+        import_mavsdk,
+    )
+
+    n = env_cfg.num_drones
+    if o["url"] and o["mavlink_port"] != DEFAULT_BASE_PORT:
+        raise CedaError(f"--url {o['url']} names every link: drop --mavlink-port")
+    urls = o["url"] or default_urls(n, o["mavlink_port"])
+    text = o["sysids"]
+    ids = None if text in (None, "any") else _parse_sysids(text, n)
+    import_mavsdk()
+    return MavsdkBackend(
+        flight.grid,
+        env_cfg.zones,
+        urls=urls,
+        grpc_base_port=o["grpc_port"],
+        sysids=ids,
+        check_sysids=text != "any",
+        frame=o["frame"],
+        speed_factor=o["speed_factor"],
+    )
+
+
+def _parse_sysids(text: str, n: int) -> list[int]:
+    from ceda.errors import CedaError
+
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != n or not all(p.isdigit() and 1 <= int(p) <= 255 for p in parts):
+        raise CedaError(
+            f"--sysids {text!r} must be {n} system ids in [1, 255], comma-separated (one per "
+            "drone), or 'any'"
+        )
+    return [int(p) for p in parts]
 
 
 def _flight_config(o: dict[str, Any]) -> Any:
@@ -281,6 +339,7 @@ def _flight_config(o: dict[str, Any]) -> Any:
         tick_hz=o["tick_hz"],
         altitude_m=o["altitude"],
         altitude_step_m=o["altitude_step"],
+        max_altitude_m=o["max_altitude"],
         cell_size_m=o["cell_size"],
         origin_north_m=north,
         origin_east_m=east,
@@ -400,7 +459,13 @@ def _report(run: dict[str, Any], results: dict[str, Any], o: dict[str, Any], sta
     meta["conditions_not_flown"] = [c.name for c in conds if not results.get(c.name)]
     meta["overrides"] = list(o["set_"] or [])
     if o["backend"] == "mavsdk":
-        meta.update(urls=be.urls, frame=o["frame"], speed_factor=o["speed_factor"])
+        meta.update(
+            urls=be.urls,
+            grpc_ports=be.grpc_ports,
+            system_ids=be.system_ids,  # what each link's vehicle said (None: not checked)
+            frame=o["frame"],
+            speed_factor=o["speed_factor"],
+        )
     if o["bound"]:
         meta["tracking_bound"] = report.tracking_bounds(results, env_cfg, flight)
         for name, b in meta["tracking_bound"].items():

@@ -93,6 +93,12 @@ PACINGS = ("paced", "hold", "fixed")
 FIXED_STARTS = ("flying", "standing")
 SETPOINTS = ("path", "cell")
 RETURN_STACK_M = 2.0  # vertical spacing of the return legs (drone i at altitude + 2 i m)
+# altitude layers (docs/flight.md, "Fleets beyond two"): the spacing beyond two drones
+# unless one is given, and the least one: PX4 SIH hovers within 0.23 m of its height
+# setpoint (px4-sitl/README.md), so layers nearer than twice that overlap
+AUTO_LAYER_M = 1.0
+MIN_LAYER_M = 0.5
+MAX_LAYER_M = 20.0
 REPOSITION_STILL_M_S = 0.3  # the closed loop starts with the vehicles this still
 REPOSITION_SETTLE_S = 15.0  # ... if they get this still within this long after the legs
 TOP_UP_PER_TICK = 2  # the lookahead fills at up to 2 world steps per tick (1 net at 4 Hz)
@@ -167,9 +173,13 @@ class FlightConfig:
     # the vehicles' dynamics the pace plans with: the calibrated PX4 SIH quad (docs/flight.md)
     vehicle_accel_m_s2: float = MultirotorParams().max_accel_xy
     vehicle_drag_per_s: float = MultirotorParams().drag_per_s
-    # drone i flies the loop at altitude_m + i·altitude_step_m: vehicles in adjacent cells
-    # then pass above each other (the separation is measured in 3-D)
-    altitude_step_m: float = 0.0
+    # altitude layers: drone i flies the loop at altitude_m + i·altitude_step_m, so vehicles
+    # in adjacent cells pass above each other (the separation is measured in 3-D); 0: one
+    # shared altitude; None: 0 for up to two drones (the paper's setting, the result
+    # tables), AUTO_LAYER_M beyond. Else in [MIN_LAYER_M, MAX_LAYER_M]
+    altitude_step_m: float | None = None
+    # no layer and no return leg above this (m above each vehicle's ground reading)
+    max_altitude_m: float = 50.0
     max_ticks: int | None = None  # None: until the world's episode ends
     # the world's work in a tick (decisions, paths: off the event loop, docs/flight.md,
     # "The control loop never waits") may take this share of the tick; the tick then goes
@@ -198,6 +208,7 @@ class FlightConfig:
         for name in (
             "tick_hz",
             "altitude_m",
+            "max_altitude_m",
             "cell_size_m",
             "sync_tolerance_m",
             "accel_budget",
@@ -229,7 +240,6 @@ class FlightConfig:
             raise CedaError("pacing = 'paced' leads the vehicles along paths: setpoints = 'path'")
         for name, lo, hi in (
             ("feedforward_gain", 0.0, 1.0),
-            ("altitude_step_m", 0.0, 20.0),
             ("lead_s", 0.0, 2.0),
             ("accel_ff_gain", 0.0, 3.0),
             ("step_margin_m", 0.0, 10.0),
@@ -244,6 +254,7 @@ class FlightConfig:
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
                 raise CedaError(f"{name} = {v!r} must be a number in [{lo:g}, {hi:g}]")
+        self._check_layers()
         if not self.lag_full_steps < self.lag_stop_steps:
             raise CedaError(
                 f"lag_stop_steps = {self.lag_stop_steps!r} must exceed lag_full_steps = "
@@ -268,6 +279,34 @@ class FlightConfig:
         if isinstance(la, bool) or not isinstance(la, int) or not 0 <= la <= 50:
             raise CedaError(f"lookahead_steps = {la!r} must be an integer in [0, 50] (world steps)")
 
+    def _check_layers(self) -> None:
+        step = self.altitude_step_m
+        if step is None:
+            return
+        number = not isinstance(step, bool) and isinstance(step, (int, float))
+        if not number or not (step == 0 or MIN_LAYER_M <= step <= MAX_LAYER_M):
+            raise CedaError(
+                f"altitude_step_m = {step!r} must be 0 (one shared altitude) or a number in "
+                f"[{MIN_LAYER_M:g}, {MAX_LAYER_M:g}] m: nearer layers overlap in a hovering "
+                "vehicle's height error"
+            )
+        if not self.max_altitude_m > self.altitude_m:
+            raise CedaError(
+                f"max_altitude_m = {self.max_altitude_m!r} must exceed altitude_m = "
+                f"{self.altitude_m!r}"
+            )
+
+    def check_fleet(self, n: int) -> None:
+        """The layers and the return legs of ``n`` drones stay under ``max_altitude_m``."""
+        top = max(self.return_altitude(n - 1, n), self.altitude(n - 1, n))
+        if top > self.max_altitude_m + 1e-9:
+            raise CedaError(
+                f"altitude_step_m = {self.layer_spacing(n):g} puts drone {n - 1} of {n} at "
+                f"{top:g} m (altitude_m {self.altitude_m:g}, return legs {RETURN_STACK_M:g} m "
+                f"apart), above max_altitude_m = {self.max_altitude_m:g}: lower the altitude "
+                "or the layer spacing"
+            )
+
     @property
     def grid(self) -> GridFrame:
         return GridFrame(self.cell_size_m, self.origin_north_m, self.origin_east_m)
@@ -290,9 +329,21 @@ class FlightConfig:
     def tick_s(self) -> float:
         return 1.0 / self.tick_hz
 
-    def altitude(self, i: int) -> float:
-        """Drone ``i``'s flight height during the loop (m above its ground reading)."""
-        return self.altitude_m + i * self.altitude_step_m
+    def layer_spacing(self, n: int) -> float:
+        """The altitude layers' spacing for a fleet of ``n`` (``altitude_step_m`` or its
+        default)."""
+        if self.altitude_step_m is not None:
+            return float(self.altitude_step_m)
+        return AUTO_LAYER_M if n > 2 else 0.0
+
+    def altitude(self, i: int, n: int = 2) -> float:
+        """Drone ``i`` of ``n``'s flight height during the loop (m above its ground reading)."""
+        return self.altitude_m + i * self.layer_spacing(n)
+
+    def return_altitude(self, i: int, n: int = 2) -> float:
+        """Drone ``i``'s return leg: stacked RETURN_STACK_M apart, never below its layer; the
+        order of the layers is kept, so no vehicle crosses another's height on the way."""
+        return max(self.altitude_m + RETURN_STACK_M * i, self.altitude(i, n))
 
 
 class TelemetryLost(FlightError):
@@ -510,6 +561,7 @@ class Coordinator:
                 f"the backend flies {backend.num_vehicles} vehicles but the world has "
                 f"env.num_drones = {n}: give one vehicle per drone"
             )
+        self.cfg.check_fleet(n)
         self.n = n
         self.home = np.asarray(self.env_config.zones, dtype=np.int64)
         self._log: EpisodeLog | None = None
@@ -750,7 +802,9 @@ class Coordinator:
 
     async def _takeoff_all(self) -> None:
         alt = self.cfg.altitude_m
-        self._event("takeoff", altitude_m=alt)
+        # each climbs on to its layer on the way to its start cell
+        layers = [self.cfg.altitude(i, self.n) for i in range(self.n)]
+        self._event("takeoff", altitude_m=alt, layers_m=layers)
         await asyncio.gather(*(self.backend.takeoff(i, alt) for i in range(self.n)))
 
         def up() -> bool:
@@ -787,7 +841,7 @@ class Coordinator:
             for i in range(self.n):
                 tel = self._tel(i)
                 off = math.hypot(tel.north - target[i, 0], tel.east - target[i, 1])
-                high = abs(tel.height - self.cfg.altitude(i)) > 0.5
+                high = abs(tel.height - self.cfg.altitude(i, self.n)) > 0.5
                 # and nearly still: a vehicle still coasting on from the reposition leg
                 # sets off on the world's first moves the wrong way
                 speed = math.hypot(tel.vn, tel.ve)
@@ -874,7 +928,7 @@ class Coordinator:
                     i,
                     float(pos[0]),
                     float(pos[1]),
-                    cfg.altitude(i),
+                    cfg.altitude(i, self.n),
                     float(u[0] * v),
                     float(u[1] * v),
                     (float(ff[0]), float(ff[1])),
@@ -1173,7 +1227,9 @@ class Coordinator:
             loop.prev_cells = loop.cells
             for i in flying:
                 n, e = loop.intended[i]
-                await b.set_setpoint(i, float(n), float(e), cfg.altitude(i), *vel[i].tolist())
+                await b.set_setpoint(
+                    i, float(n), float(e), cfg.altitude(i, self.n), *vel[i].tolist()
+                )
             return
         if cfg.pacing == "paced":
             # the reference leads at most to the world's next cell (half way while the
@@ -1211,7 +1267,7 @@ class Coordinator:
                     i,
                     float(pos[i, 0]),
                     float(pos[i, 1]),
-                    cfg.altitude(i),
+                    cfg.altitude(i, self.n),
                     float(vel[i, 0]),
                     float(vel[i, 1]),
                     (float(acc[i, 0]), float(acc[i, 1])),
@@ -1333,7 +1389,6 @@ class Coordinator:
     async def _finish(self) -> None:
         """Bring every vehicle still flying down: home first unless its battery is empty
         (the world's battery at the executed step)."""
-        alt = self.cfg.altitude_m
         home = self.grid.cell_to_ne(self.home)
         assert self._executed is not None
         battery = self._executed.battery[0]
@@ -1345,7 +1400,7 @@ class Coordinator:
         if going_home:
             self._event("return_home", drones=going_home)
             for i in going_home:
-                h = max(alt + RETURN_STACK_M * i, self.cfg.altitude(i))
+                h = self.cfg.return_altitude(i, self.n)
                 await self.backend.set_setpoint(i, float(home[i, 0]), float(home[i, 1]), h)
 
             def home_reached() -> bool:

@@ -2,9 +2,18 @@
 
 One :class:`mavsdk.System` per drone, each with its own ``mavsdk_server`` on its own gRPC
 port (``grpc_base_port + i``) and its own MAVLink link (``udpin://0.0.0.0:14540 + i`` by
-default: PX4 SITL instance ``i`` sends its API link to 14540 + i). MAVSDK 3.x still
-accepts the older ``udp://:14540`` spelling (with a deprecation warning from
-``mavsdk_server``).
+default: PX4 SITL instance ``i``, ``px4 -i i``, sends its API link to 14540 + i and is
+MAVLink system ``i + 1``). MAVSDK 3.x still accepts the older ``udp://:14540`` spelling
+(with a deprecation warning from ``mavsdk_server``).
+
+**Fleets of N.** Every port is derived per instance and checked before anything starts:
+the links' local ports and the gRPC ports must be distinct, valid and free (a
+``mavsdk_server`` whose UDP bind fails does not exit, it waits for ever, and gRPC lets a
+second server share a listening port), and each link's vehicle must be the system the
+drone expects (``sysids``, default ``i + 1``): with six instances a swapped port would
+otherwise fly one vehicle as another drone, towards another landing zone. PX4 instances
+from 10 on all send to 14549 (``px4-rc.mavlink``), which one server per port cannot tell
+apart: the default URLs stop at ten drones.
 
 Control is offboard position (``set_position_velocity_ned``): MAVSDK re-sends the last
 setpoint by itself between our ticks, so the stream PX4 needs never stops while the
@@ -37,12 +46,13 @@ import asyncio
 import atexit
 import contextlib
 import shutil
+import socket
 import subprocess
 import sys
 import time
 import warnings
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Coroutine, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +65,8 @@ from ceda.flight.vehicle import LandedState
 FRAMES = ("lz", "shared", "home")
 DEFAULT_BASE_PORT = 14540
 DEFAULT_GRPC_PORT = 50051
+# PX4 instance i >= 10 sends its API link to 14549, the same port (px4-rc.mavlink)
+MAX_PX4_INSTANCES = 10
 
 
 STATUS_TEXT_S = 3.0  # status texts this recent explain a refusal
@@ -111,7 +123,68 @@ def start_server(binary: Path, grpc_port: int, url: str) -> subprocess.Popen[byt
 
 
 def default_urls(n: int, base_port: int = DEFAULT_BASE_PORT) -> list[str]:
+    """Drone ``i`` listens where PX4 SITL instance ``i`` sends: ``base_port + i``."""
+    if n > MAX_PX4_INSTANCES:
+        raise CedaError(
+            f"{n} drones: PX4 SITL instances from {MAX_PX4_INSTANCES} on all send to "
+            f"{DEFAULT_BASE_PORT + MAX_PX4_INSTANCES - 1}; give one --url per drone"
+        )
+    check_port(base_port, "--mavlink-port")
+    if base_port + n - 1 > 65535:
+        raise CedaError(
+            f"--mavlink-port {base_port} puts drone {n - 1} on port {base_port + n - 1}, "
+            "beyond 65535"
+        )
     return [f"udpin://0.0.0.0:{base_port + i}" for i in range(n)]
+
+
+def check_port(port: int, what: str) -> None:
+    if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
+        raise CedaError(f"{what} is {port!r}, not a port in [1, 65535]")
+
+
+def local_port(url: str) -> tuple[str, str, int] | None:
+    """``(protocol, host, port)`` that ``mavsdk_server`` binds for ``url`` (``udpin://``,
+    the classic ``udp://``, ``tcpin://``), or None where it binds nothing it names
+    (``udpout``, ``tcpout``, ``serial``)."""
+    scheme, _, rest = url.partition("://")
+    if scheme not in ("udpin", "udp", "tcpin"):
+        return None
+    host, sep, port = rest.rpartition(":")
+    if not sep or not port.isdigit():
+        raise CedaError(f"--url {url!r} names no port (e.g. udpin://0.0.0.0:14540)")
+    check_port(int(port), f"the port of --url {url!r}")
+    return ("tcp" if scheme == "tcpin" else "udp"), host or "0.0.0.0", int(port)
+
+
+def port_in_use(protocol: str, host: str, port: int) -> bool:
+    """Whether binding ``host:port`` fails now. SO_REUSEADDR, as servers set it: a TCP port
+    in TIME_WAIT is free, one a server listens on (even with SO_REUSEPORT) is not."""
+    kind = socket.SOCK_STREAM if protocol == "tcp" else socket.SOCK_DGRAM
+    with socket.socket(socket.AF_INET, kind) as s:
+        if protocol == "tcp":
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return True
+    return False
+
+
+async def _first_error(coros: Iterable[Coroutine[Any, Any, None]]) -> None:
+    """Run ``coros`` together; the first to fail cancels the others and its error is
+    raised as it is (``asyncio.gather`` would leave the others running, a TaskGroup
+    would wrap the error in an ExceptionGroup)."""
+    tasks = [asyncio.ensure_future(c) for c in coros]
+    try:
+        done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_EXCEPTION)
+    finally:
+        for t in tasks:
+            t.cancel()
+    await asyncio.gather(*pending, return_exceptions=True)  # cancelled: let them finish
+    for t in tasks:
+        if t in done and not t.cancelled() and t.exception() is not None:
+            raise t.exception()  # type: ignore[misc]
 
 
 def import_mavsdk() -> Any:
@@ -144,6 +217,8 @@ class MavsdkBackend(FlightBackend):
         urls: Sequence[str] | None = None,
         grpc_base_port: int = DEFAULT_GRPC_PORT,
         grpc_ports: Sequence[int] | None = None,
+        sysids: Sequence[int] | None = None,
+        check_sysids: bool = True,
         frame: str = "lz",
         speed_factor: float = 1.0,
         telemetry_hz: float = 20.0,
@@ -158,14 +233,23 @@ class MavsdkBackend(FlightBackend):
             raise CedaError(
                 f"{len(self.urls)} --url given for {n} drones: give one MAVLink address per drone"
             )
-        for u in self.urls:
-            if "://" not in u:
-                raise CedaError(
-                    f"--url {u!r} is not a MAVSDK connection URL (e.g. udpin://0.0.0.0:14540)"
-                )
+        self._check_urls()
+        check_port(grpc_base_port, "--grpc-port")
         self.grpc_ports = list(grpc_ports) if grpc_ports else [grpc_base_port + i for i in range(n)]
+        for i, port in enumerate(self.grpc_ports):
+            check_port(port, f"gRPC port of drone {i}")
         if len(set(self.grpc_ports)) != n:
             raise CedaError(f"gRPC ports {self.grpc_ports} must be distinct, one per drone")
+        # PX4 SITL instance i is MAVLink system i + 1 (rcS: MAV_SYS_ID = px4_instance + 1)
+        self.sysids = list(sysids) if sysids is not None else [i + 1 for i in range(n)]
+        if len(self.sysids) != n or not all(
+            isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 255 for v in self.sysids
+        ):
+            raise CedaError(
+                f"system ids {self.sysids} must be {n} integers in [1, 255], one per drone"
+            )
+        self.check_sysids = bool(check_sysids)
+        self.system_ids: list[int | None] = [None] * n  # what each link's vehicle said
         if frame not in FRAMES:
             raise CedaError(f"frame {frame!r} is unknown: choose one of {', '.join(FRAMES)}")
         if not speed_factor > 0:
@@ -196,6 +280,38 @@ class MavsdkBackend(FlightBackend):
         self._t0 = time.monotonic()
         self._connected = False
 
+    def _check_urls(self) -> None:
+        seen: dict[tuple[str, int], str] = {}
+        for u in self.urls:
+            if "://" not in u:
+                raise CedaError(
+                    f"--url {u!r} is not a MAVSDK connection URL (e.g. udpin://0.0.0.0:14540)"
+                )
+            bound = local_port(u)
+            if bound is None:
+                continue
+            key = (bound[0], bound[2])
+            if key in seen:
+                raise CedaError(
+                    f"--url {u!r} listens on the port of {seen[key]!r}: one port per drone"
+                )
+            seen[key] = u
+
+    def _ports_free(self) -> None:
+        """Every port a server will bind is free now (see the module's docstring)."""
+        for i, (url, grpc) in enumerate(zip(self.urls, self.grpc_ports, strict=True)):
+            bound = local_port(url)
+            if bound is not None and port_in_use(*bound):
+                raise FlightError(
+                    f"drone {i}: {bound[0].upper()} port {bound[2]} of {url} is in use "
+                    "(another mavsdk_server, ceda fly or ground station?)"
+                )
+            if port_in_use("tcp", "0.0.0.0", grpc):
+                raise FlightError(
+                    f"drone {i}: gRPC port {grpc} is in use (a mavsdk_server left running?): "
+                    "free it or choose another --grpc-port"
+                )
+
     # ---------------------------------------------------------------- clock
 
     def now(self) -> float:
@@ -212,19 +328,13 @@ class MavsdkBackend(FlightBackend):
         self._mavsdk = import_mavsdk()
         System = self._mavsdk.System
         binary = server_binary(self._mavsdk)
-        for i, (url, port) in enumerate(zip(self.urls, self.grpc_ports)):
+        self._ports_free()
+        for url, port in zip(self.urls, self.grpc_ports, strict=True):
             self._servers.append(start_server(binary, port, url))
-            system = System(mavsdk_server_address="127.0.0.1", port=port)
-            self._systems.append(system)
-            try:
-                # mavsdk_server starts its gRPC server only once it has discovered a vehicle
-                await within(system.connect(system_address=url), self.connect_timeout_s)
-                await within(self._until_connected(system), self.connect_timeout_s)
-            except TimeoutError:
-                raise FlightError(
-                    f"drone {i}: no vehicle on {url} after {self.connect_timeout_s:g} s "
-                    "(is PX4 SITL / the test vehicle running and sending there?)"
-                ) from None
+            self._systems.append(System(mavsdk_server_address="127.0.0.1", port=port))
+        # all links at once: N sequential discoveries would take N times as long
+        await _first_error(self._connect_one(i) for i in range(self.num_vehicles))
+        for i, system in enumerate(self._systems):
             self._start_subscriptions(i, system)
         for system in self._systems:
             with contextlib.suppress(Exception):  # PX4 may keep its own rate: not fatal
@@ -235,6 +345,51 @@ class MavsdkBackend(FlightBackend):
         self._connected = True
         if self.frame_mode == "home":
             await self._frames_from_home()
+
+    async def _connect_one(self, i: int) -> None:
+        url, system = self.urls[i], self._systems[i]
+        try:
+            # mavsdk_server starts its gRPC server only once it has discovered a vehicle
+            await within(system.connect(system_address=url), self.connect_timeout_s)
+            await within(self._until_connected(system), self.connect_timeout_s)
+        except TimeoutError:
+            code = self._servers[i].poll()
+            why = (
+                f"its mavsdk_server exited with {code}"
+                if code is not None
+                else "is PX4 SITL / the test vehicle running and sending there?"
+            )
+            raise FlightError(
+                f"drone {i}: no vehicle on {url} after {self.connect_timeout_s:g} s ({why})"
+            ) from None
+        if self.check_sysids:
+            await self._check_sysid(i)
+
+    async def _check_sysid(self, i: int) -> None:
+        """The vehicle on drone ``i``'s link is the expected MAVLink system (its HEARTBEAT's
+        source system; PX4 SITL instance ``k`` is system ``k + 1``)."""
+        try:
+            said = await within(self._heartbeat_sysid(self._systems[i]), self.connect_timeout_s)
+        except TimeoutError:
+            raise FlightError(f"drone {i}: no HEARTBEAT on {self.urls[i]}") from None
+        self.system_ids[i] = said
+        if said != self.sysids[i]:
+            raise FlightError(
+                f"drone {i}: the vehicle on {self.urls[i]} is MAVLink system {said}, expected "
+                f"{self.sysids[i]} (PX4 SITL instance k is system k + 1 and sends to 14540 + k: "
+                "check --url / --mavlink-port and each instance's -i, or give --sysids)"
+            )
+
+    @staticmethod
+    async def _heartbeat_sysid(system: Any) -> int:
+        stream = system.mavlink_direct.message("HEARTBEAT")
+        try:
+            async for msg in stream:
+                if int(msg.component_id) == 1:  # the autopilot (MAV_COMP_ID_AUTOPILOT1)
+                    return int(msg.system_id)
+        finally:
+            await stream.aclose()  # ends the gRPC stream now, not at garbage collection
+        raise TimeoutError
 
     @staticmethod
     async def _until_connected(system: Any) -> None:
