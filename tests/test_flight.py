@@ -750,3 +750,73 @@ def test_the_fixed_world_starts_flying_its_vehicles_pass_the_start_at_its_pace()
     assert np.nanmax(fe) < 4.0 < np.nanmax(se)
     names = [e["event"] for e in flying.events]
     assert names.index("flying_start") > names.index("loop")
+
+
+# ---------------------------------------------------------------------- fleets beyond two
+
+
+def _unflown_record(policy_name: str, cfg: EnvConfig, seed: int, steps: int) -> dict:
+    """The world stepped ``steps`` times without vehicles, scored as it stands."""
+    from ceda.env.core import VecDroneDeliveryEnv
+    from ceda.env.metrics import episode_record
+
+    policy = make_policy(policy_name)
+    env = VecDroneDeliveryEnv(1, cfg, seed=[seed], autoreset=False)
+    policy.reset(env)
+    obs = env.observations
+    for _ in range(steps):
+        obs = env.step(policy.act(obs, env)).obs
+    return episode_record(cfg, env.state.take(np.array([0])), 0)
+
+
+@pytest.mark.parametrize("scenario", ["incident_clusters", "wide_area"])  # N = 4, N = 6
+def test_fleets_of_four_and_six_fly_in_layers_and_the_world_is_the_unflown_one(scenario):
+    cfg = EnvConfig.scenario(scenario)
+    n = cfg.num_drones
+    fc = FlightConfig(max_ticks=80)  # the paced default, 8 steps of lookahead
+    be = KinematicBackend(fc.grid, cfg.zones)
+    co = Coordinator(be, make_policy("smart_edf"), cfg, parse_condition("nominal"), fc)
+    log = asyncio.run(co.run_episode(0))
+    assert log.aborted is None and log.ticks == 80
+    steps = log.record["steps"]
+    assert 40 <= steps <= 80  # the world held on some ticks, never stepped differently
+    assert log.record == _unflown_record("smart_edf", cfg, 0, steps)
+    s = log.summary()
+    assert s["collisions"] == 0
+    assert s["vehicles_landed"] == 1.0 and all(v.on_ground and not v.armed for v in be.vehicles)
+    # beyond two drones the layers are 1 m apart by default: drone i at 5 + i m
+    heights = log.arrays()["actual"][10:, :, 2]
+    assert np.allclose(heights.mean(axis=0), 5.0 + np.arange(n), atol=0.2)
+    assert log.min_separation_m >= 0.9
+    # each came home to its own zone
+    home = fc.grid.cell_to_ne(np.array(cfg.zones))
+    for i, v in enumerate(be.vehicles):
+        assert math.hypot(v.n, v.e) < 1.0, (i, home[i])
+
+
+def test_layer_spacing_is_validated_for_the_fleet():
+    assert FlightConfig().layer_spacing(2) == 0.0  # the paper's two drones: one altitude
+    assert FlightConfig().layer_spacing(6) == 1.0
+    assert FlightConfig(altitude_step_m=0).layer_spacing(6) == 0.0
+    assert [FlightConfig(altitude_step_m=2).altitude(i, 4) for i in range(4)] == [5, 7, 9, 11]
+    # the return legs keep 2 m apart and never go below the layer
+    fc = FlightConfig(altitude_step_m=3)
+    assert [fc.return_altitude(i, 3) for i in range(3)] == [5, 8, 11]
+    assert [FlightConfig().return_altitude(i, 3) for i in range(3)] == [5, 7, 9]
+    for bad in (0.2, -1, math.nan, math.inf, 25.0, True):
+        with pytest.raises(CedaError, match=rf"altitude_step_m = {bad!r} must be 0 .*\[0.5, 20\]"):
+            FlightConfig(altitude_step_m=bad)
+    with pytest.raises(CedaError, match="max_altitude_m = 4 must exceed altitude_m = 5"):
+        FlightConfig(max_altitude_m=4)
+    with pytest.raises(CedaError, match=r"puts drone 5 of 6 at 55 m .* above max_altitude_m = 50"):
+        FlightConfig(altitude_step_m=10).check_fleet(6)
+    FlightConfig(altitude_step_m=10).check_fleet(2)  # 15 m: fine
+
+
+def test_fly_names_a_layer_spacing_the_fleet_cannot_fly(tmp_path):
+    args = ["fly", "--out", str(tmp_path), "--scenario", "wide_area", "--altitude-step", "10"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2
+    lines = [ln for ln in result.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "drone 5 of 6 at 55 m" in lines[0], result.output
+    assert not (tmp_path / "flight.json").exists()

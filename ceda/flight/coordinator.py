@@ -280,6 +280,11 @@ class FlightConfig:
             raise CedaError(f"lookahead_steps = {la!r} must be an integer in [0, 50] (world steps)")
 
     def _check_layers(self) -> None:
+        if not self.max_altitude_m > self.altitude_m:
+            raise CedaError(
+                f"max_altitude_m = {self.max_altitude_m!r} must exceed altitude_m = "
+                f"{self.altitude_m!r}"
+            )
         step = self.altitude_step_m
         if step is None:
             return
@@ -289,11 +294,6 @@ class FlightConfig:
                 f"altitude_step_m = {step!r} must be 0 (one shared altitude) or a number in "
                 f"[{MIN_LAYER_M:g}, {MAX_LAYER_M:g}] m: nearer layers overlap in a hovering "
                 "vehicle's height error"
-            )
-        if not self.max_altitude_m > self.altitude_m:
-            raise CedaError(
-                f"max_altitude_m = {self.max_altitude_m!r} must exceed altitude_m = "
-                f"{self.altitude_m!r}"
             )
 
     def check_fleet(self, n: int) -> None:
