@@ -644,6 +644,30 @@ def test_fly_command_writes_json_and_figures(tmp_path):
         (["--start", "rolling"], "fixed_start = 'rolling' is unknown: choose one of flying"),
         (["--setpoints", "cell"], "setpoints = 'path'"),
         (["--set", "env.p_fail=7"], "env.p_fail = 7"),
+        (["--altitude-step", "0.2"], "altitude_step_m = 0.2 must be 0 (one shared altitude)"),
+        (["--altitude-step", "nan"], "altitude_step_m = nan must be 0"),
+        (["--max-altitude", "3"], "max_altitude_m = 3.0 must exceed altitude_m = 5.0"),
+        (["--mavlink-port", "24540"], "--mavlink-port 24540 applies to --backend mavsdk only"),
+        # the fleet's ports and ids, named before any mavsdk_server starts
+        (["--backend", "mavsdk", "--mavlink-port", "70000"], "--mavlink-port is 70000, not a"),
+        (
+            ["--backend", "mavsdk", "--scenario", "wide_area", "--mavlink-port", "65533"],
+            "--mavlink-port 65533 puts drone 5 on port 65538",
+        ),
+        (["--backend", "mavsdk", "--grpc-port", "0"], "--grpc-port is 0, not a port"),
+        (["--backend", "mavsdk", "--sysids", "1,x"], "--sysids '1,x' must be 2 system ids"),
+        (
+            ["--backend", "mavsdk", "--url", "udpin://0.0.0.0:24540", "--url", "udp://:24540"],
+            "--url 'udp://:24540' listens on the port of 'udpin://0.0.0.0:24540'",
+        ),
+        (
+            [
+                *("--backend", "mavsdk", "--url", "udpin://:1", "--url", "udpin://:2"),
+                "--mavlink-port",
+                "24540",
+            ],
+            "drop --mavlink-port",
+        ),
     ],
 )
 def test_fly_bad_input_is_a_one_line_error(tmp_path, args, message):

@@ -297,8 +297,7 @@ def _mavsdk_backend(o: dict[str, Any], flight: Any, env_cfg: Any) -> Any:
     urls = o["url"] or default_urls(n, o["mavlink_port"])
     text = o["sysids"]
     ids = None if text in (None, "any") else _parse_sysids(text, n)
-    import_mavsdk()
-    return MavsdkBackend(
+    backend = MavsdkBackend(  # its checks need no MAVSDK: they name a bad value first
         flight.grid,
         env_cfg.zones,
         urls=urls,
@@ -308,6 +307,8 @@ def _mavsdk_backend(o: dict[str, Any], flight: Any, env_cfg: Any) -> Any:
         frame=o["frame"],
         speed_factor=o["speed_factor"],
     )
+    import_mavsdk()
+    return backend
 
 
 def _parse_sysids(text: str, n: int) -> list[int]:
