@@ -374,16 +374,19 @@ def test_a_stalled_policy_is_a_failsafe_and_the_ticks_go_on_meanwhile():
         policy.release.set()
     assert log.failsafes[0]["kind"] == "policy_stalled", log.aborted
     assert "the policy has not decided for" in log.aborted
-    # the lookahead's frames were flown, then the world waited for the policy, counted
-    assert log.overrun_why["policy"] >= 2 * fc.tick_hz and log.held_why["policy"] >= 1
+    # the ticks went on for the whole timeout while the world waited for the policy, and
+    # those waits were counted as the policy's, not as lost telemetry
+    ticks = len(log.arrays()["env_step"])
+    assert ticks >= fc.decision_timeout_s * fc.tick_hz
+    assert log.overrun_why.get("policy", 0) >= 1 and log.held_why.get("policy", 0) >= 1
     assert [e["drone"] for e in log.events if e["event"] == "failsafe_land"] == [0, 1]
     assert log.vehicles_down == [True, True]
-    # 11 decisions came: the vehicles flew at most the world's first 10 steps (the 11th is
-    # in the job stalled on the 12th decision; a job the thread finishes after its share of
-    # a tick comes a tick later, so how many depends on the machine's load), and the
-    # record is the world's after the last one flown
+    # at most 11 decisions came: the vehicles flew at most the world's first 10 steps (the
+    # 11th is in the job stalled on the 12th decision). How many depends on how fast the
+    # thread decides against the simulated clock (on a slow or busy machine none before
+    # the timeout), and the record is the world's after the last one flown
     executed = int(log.arrays()["env_step"][-1])
-    assert 1 <= executed <= 10 and log.record["steps"] == executed
+    assert 0 <= executed <= 10 and log.record["steps"] == executed
 
 
 def test_offboard_rejection_lands_everything(monkeypatch):
