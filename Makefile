@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	# torch first, pinned, so pip takes the local CPU wheel and never a CUDA build
 	$(BIN)/python -m pip install --quiet "torch==2.13.0"
-	$(BIN)/python -m pip install --quiet -e ".[dev,plots,rl,flight,distributed]"
+	$(BIN)/python -m pip install --quiet -e ".[dev,plots,rl,flight,distributed,marl]"
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -51,6 +51,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("flight", "replay"),
     ("experiments",),
     ("agents",),
+    ("marl",),  # the world for MARL libraries: drives the agents' choice space
     ("bench", "cli"),
 )
 # Imports from a lower layer up into a higher one that are there on purpose, each inside a

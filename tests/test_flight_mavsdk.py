@@ -186,12 +186,14 @@ def test_four_test_vehicles_fly_incident_clusters_in_altitude_layers(rig4):
 
 
 def test_a_link_to_another_vehicle_is_refused_before_anything_flies():
-    # drones 0 and 1 given each other's links: vehicle 2 would fly to drone 0's zone
+    # drones 0 and 1 given each other's links: vehicle 2 would fly to drone 0's zone. The
+    # links are discovered together, so whichever drone's check ends first is the one named
     r = Rig(order=[1, 0])
     try:
         from ceda.flight.backends import FlightError
 
-        with pytest.raises(FlightError, match="is MAVLink system 2, expected 1"):
+        swapped = r"drone (0: .* is MAVLink system 2, expected 1|1: .* system 1, expected 2)"
+        with pytest.raises(FlightError, match=swapped):
             asyncio.run(r.backend.connect())
         assert all(CMD_COMPONENT_ARM_DISARM not in _commands(v) for v in r.vehicles)
     finally:

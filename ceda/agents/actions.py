@@ -245,8 +245,10 @@ class DecisionClock:
         elif self.legal is not None:
             self.age[np.asarray(worlds)] = self.every  # forces a decision
 
-    def due(self, legal: np.ndarray) -> np.ndarray:
-        """``bool[B]``: the worlds that decide now (``legal``: ``bool[B, N, A]``)."""
+    def due(self, legal: np.ndarray, live: np.ndarray | None = None) -> np.ndarray:
+        """``bool[B]``: the worlds that decide now (``legal``: ``bool[B, N, A]``).
+        ``live`` (``bool[B]``): the worlds that stepped since the last call; the others
+        (paused) keep their clocks and do not decide."""
         b, n = legal.shape[:2]
         if self.legal is None or self.legal.shape != legal.shape:
             self.age = np.full(b, self.every, dtype=np.int64)
@@ -257,6 +259,11 @@ class DecisionClock:
         # a held choice that turned illegal always forces a new decision
         held = np.take_along_axis(legal, self.choice[..., None], axis=-1)[..., 0]
         due |= ~held.all(axis=1)
+        if live is not None:
+            due &= live
+            self.legal = np.where(live[:, None, None], legal, self.legal)
+            self.age = np.where(due, 1, np.where(live, self.age + 1, self.age))
+            return due
         self.legal = legal.copy()
         self.age = np.where(due, 1, self.age + 1)
         return due

@@ -364,7 +364,7 @@ class VecDroneDeliveryEnv:
         u = crng.uniform(crng.hash_u64(head, crng.STREAM_WIND), self._drone_ids)
         return in_wind & (u < cfg.p_wind)
 
-    def step(self, actions: Any) -> StepResult:
+    def step(self, actions: Any, pause: np.ndarray | None = None) -> StepResult:
         """Advance every world one step (the order of SPEC §2), as seven phases: move
         (failures, blocks, drone conflicts), land, drain, deliver, patients (timers,
         expiry, weights, spawns, hazards), reward, finish (observations, held worlds,
@@ -372,11 +372,23 @@ class VecDroneDeliveryEnv:
 
         Cells are handled as flat indices into the padded maps (``self._flat``), so a
         flag lookup is one ``take`` and comparing two cells one integer comparison.
+
+        ``pause`` (``bool[B]``): worlds that do not advance this step (their state and
+        observation stay, their reward is 0), as a finished world waits for its reset;
+        for learners whose worlds decide at different steps (``ceda.marl``).
         """
         if self._needs_reset:
             raise CedaError("step() called after the episode ended without autoreset: call reset()")
         a = self._check_actions(actions)
         held = self._held.copy()
+        if pause is not None:
+            pause = np.asarray(pause)
+            if pause.shape != held.shape or pause.dtype != bool:
+                raise CedaError(
+                    f"pause must be bool[{self.num_envs}] (one flag per world), got "
+                    f"{pause.dtype}{list(pause.shape)}"
+                )
+            held |= pause
         snapshot = self._snapshot(held) if _any(held) else None
         landed_before = self.state.landed.copy()
         active_before = ~landed_before
