@@ -250,3 +250,29 @@ def test_library_policy_input_is_a_tensordict_of_the_group():
     policy.act(env.observations, env)
     d = policy.driver
     assert seen["shape"] == ((2, 2, d.obs_dim), (2, 2, d.n_actions))
+
+
+@pytest.mark.slow
+def test_benchmarl_s_hydra_command_line_runs_a_ceda_task(tmp_path):
+    """The documented entry point (docs/interop.md), with BenchMARL's own overrides."""
+    pytest.importorskip("benchmarl", reason="the [marl] extra is not installed")
+    import subprocess
+    import sys
+
+    cmd = [
+        sys.executable, "-m", "ceda.marl.run", "algorithm=ippo", "task=ceda/baseline",
+        "task.scenario=small", "task.action_space=primitive", "experiment.max_n_frames=200",
+        "experiment.on_policy_collected_frames_per_batch=100",
+        "experiment.on_policy_n_envs_per_worker=2", "experiment.on_policy_minibatch_size=50",
+        "experiment.on_policy_n_minibatch_iters=1", "experiment.evaluation=false",
+        f"experiment.save_folder={tmp_path}", f"hydra.run.dir={tmp_path}/hydra",
+    ]  # fmt: skip
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "Task: ceda/baseline" in res.stdout
+    assert "action_space: primitive" in res.stdout
+    assert list(tmp_path.glob("ippo_baseline_mlp_*")), "BenchMARL wrote no experiment folder"
+    bad = subprocess.run([*cmd[:3], "algorithm=ippo", "task=ceda/baseline", "task.reward=gold"],
+                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert bad.returncode != 0
+    assert "reward = 'gold': choose one of ['ceda', 'paper']" in bad.stderr

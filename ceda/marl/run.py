@@ -15,6 +15,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from ceda.errors import CedaError
 from ceda.marl.benchmarl_task import register
 
 
@@ -25,7 +26,11 @@ def main(cfg: DictConfig) -> None:
     task_name = HydraConfig.get().runtime.choices.task
     print(f"\nAlgorithm: {HydraConfig.get().runtime.choices.algorithm}, Task: {task_name}")
     print(OmegaConf.to_yaml(cfg))
-    load_experiment_from_hydra(cfg, task_name=task_name).run()
+    try:
+        experiment = load_experiment_from_hydra(cfg, task_name=task_name)
+    except CedaError as exc:  # a bad task field: one line, no traceback
+        raise SystemExit(f"error: {exc}") from None
+    experiment.run()
 
 
 register()
