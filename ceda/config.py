@@ -24,6 +24,7 @@ from typing import Any, Literal, TypeVar
 
 import yaml
 
+from ceda import random_suite
 from ceda.errors import ConfigError
 
 T = TypeVar("T")
@@ -284,11 +285,7 @@ class EnvConfig:
     @classmethod
     def scenario(cls, name: str, **overrides: Any) -> EnvConfig:
         """A named scenario of SPEC §7 (``baseline``, ``fast_decay``, ...)."""
-        if name not in SCENARIOS:
-            raise ConfigError(
-                f"scenario = {name!r} is unknown: choose one of {', '.join(SCENARIOS)}"
-            )
-        data = {**SCENARIOS[name], **overrides}
+        data = {**scenario_fields(name), **overrides}
         fit_roster(data, set(overrides))
         return from_dict(cls, data, prefix="env")
 
@@ -467,7 +464,26 @@ HARD = {
 SCENARIOS.update(HARD)
 HARD_SCENARIOS = tuple(HARD)
 # suite name -> its scenarios, in table order (`ceda evaluate --suite`)
-SUITES: dict[str, tuple[str, ...]] = {"paper": PAPER_SCENARIOS, "hard": HARD_SCENARIOS}
+SUITES: dict[str, tuple[str, ...]] = {
+    "paper": PAPER_SCENARIOS,
+    "hard": HARD_SCENARIOS,
+    # K worlds drawn from what users configure, random_00 ... (ceda/random_suite.py)
+    "random": random_suite.NAMES,
+}
+
+
+def scenario_fields(name: str) -> dict[str, Any]:
+    """The fields a named scenario sets: SPEC §7's, the hard suite's, or the random suite's
+    ``random_k`` (drawn, the same everywhere)."""
+    if name in SCENARIOS:
+        return dict(SCENARIOS[name])
+    k = random_suite.index_of(name)
+    if k is not None:
+        return random_suite.world_fields(k)
+    raise ConfigError(
+        f"scenario = {name!r} is unknown: choose one of {', '.join(SCENARIOS)}, or "
+        f"{random_suite.NAMES[0]} ... {random_suite.NAMES[-1]} (the random suite)"
+    )
 
 
 # ----------------------------------------------------------------------------------

@@ -44,7 +44,7 @@ ALLOWED: dict[str, tuple[str, str]] = {
 # The layers of docs/architecture.md, lowest first: a module imports its own layer or lower
 # ones. The root package (``ceda/__init__.py``, re-exporting config and env) sits with env.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("errors", "rng", "numerics", "config"),
+    ("errors", "rng", "numerics", "random_suite", "config"),
     ("planning",),
     ("env", "ceda"),
     ("policies",),

@@ -14,7 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from ceda.config import PAPER_SCENARIOS, SCENARIOS, EnvConfig, RewardConfig, from_dict
+from ceda.config import (
+    PAPER_SCENARIOS,
+    EnvConfig,
+    RewardConfig,
+    from_dict,
+    scenario_fields,
+)
 
 
 @dataclass(frozen=True)
@@ -113,7 +119,7 @@ DISTRIBUTIONS: dict[str, WorldDistribution] = {
 
 def scenario_config(name: str, reward: RewardConfig, **over: Any) -> EnvConfig:
     """A named scenario with the training reward (evaluation metrics do not read it)."""
-    return from_dict(EnvConfig, {**SCENARIOS[name], **over}).replace(reward=reward)
+    return from_dict(EnvConfig, {**scenario_fields(name), **over}).replace(reward=reward)
 
 
 # the generalization grid: each point changes one parameter of a base scenario to a value

@@ -177,8 +177,13 @@ def evaluate_cmd(
     scenario: ScenarioOpt = "baseline",
     episodes: Annotated[int, typer.Option(min=1, help="Number of episodes.")] = 20,
     seed: Annotated[
-        int, typer.Option(min=0, help="Seed of episode 0 (episode i uses seed+i).")
-    ] = 0,
+        int | None,
+        typer.Option(
+            min=0,
+            help="Seed of episode 0 (episode i uses seed+i); default 0, for --suite random "
+            "4000000000 (its own namespace).",
+        ),
+    ] = None,
     set_: SetOpt = None,
     compare: Annotated[
         str | None, typer.Option(help="Comma-separated policies to run side by side.")
@@ -196,7 +201,7 @@ def evaluate_cmd(
     ] = None,
     suite: Annotated[
         str | None,
-        typer.Option(help="Every policy on every scenario of a suite: paper | hard."),
+        typer.Option(help="Every policy on every scenario of a suite: paper | hard | random."),
     ] = None,
     only: Annotated[
         str | None, typer.Option(help="With --suite: comma-separated scenarios of it.")
@@ -246,6 +251,10 @@ def evaluate_cmd(
         check_output_file(json_out, "--json")
     except CedaError as exc:
         fail(exc)
+    if seed is None:
+        from ceda.random_suite import EPISODE_SEEDS
+
+        seed = EPISODE_SEEDS if suite == "random" else 0
     if suite is not None:
         from ceda.experiments.suite import SuiteRun, default_cache, evaluate_suite, suite_scenarios
 
