@@ -3,6 +3,7 @@ on every call, a seed namespace nothing else plays, and reachable from the CLI."
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -97,12 +98,35 @@ def test_evaluate_plays_the_random_suite_on_its_own_seeds(tmp_path):
     res = CliRunner().invoke(
         app,
         [
-            "evaluate", "--suite", "random", "--only", "random_04", "--compare", "smart_edf",
-            "--episodes", "2", "--json", str(out), "--cache", str(tmp_path / "cache"),
+            "evaluate", "--suite", "random", "--only", "random_04,random_44", "--compare",
+            "smart_edf,naive_nnpw", "--episodes", "2", "--json", str(out),
+            "--cache", str(tmp_path / "cache"),
         ],
     )  # fmt: skip
     assert res.exit_code == 0, res.output
     doc = json.loads(out.read_text())
     assert doc["seed"] == rs.EPISODE_SEEDS
-    assert doc["scenarios"] == ["random_04"]
+    assert doc["scenarios"] == ["random_04", "random_44"]
     assert len(doc["results"]["random_04"]["smart_edf"]["episodes"]) == 2
+
+    # the report: per world, the policy minus the best online planner there (paired)
+    spec = importlib.util.spec_from_file_location(
+        "random_suite_report", ROOT / "benchmarks" / "random_suite_report.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rep = mod.report(doc, "smart_edf", floor="naive_nnpw")
+    for row in rep["worlds"]:
+        res = doc["results"][row["world"]]
+        mine = np.array([r["eta"] for r in res["smart_edf"]["episodes"]])
+        other = np.array([r["eta"] for r in res["naive_nnpw"]["episodes"]])
+        assert row["best_online"] == "naive_nnpw"  # the only other online policy
+        assert row["minus_best"]["mean"] == pytest.approx(float((mine - other).mean()))
+    assert rep["summary"]["all"]["worlds"] == 2
+    assert set(rep["targets"]) == {
+        ">= best online - 0.02 on >= 90 % of worlds",
+        "never below naive_nnpw",
+        "median difference > 0",
+    }
+    with pytest.raises(SystemExit, match="'ceda' did not run"):
+        mod.report(doc, "ceda")
