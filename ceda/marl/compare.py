@@ -230,6 +230,46 @@ def markdown(rows: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def curves_figure(out: Path, path: Path) -> None:
+    """The training episodes' η against world steps, per scenario, every run, with the
+    evaluation η of ``ceda`` and of the best planner beside it (seeds 0–99) as lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenarios = [p for p in sorted(out.iterdir()) if p.is_dir() and any(p.glob("*.json"))]
+    if not scenarios:
+        raise CedaError(f"no run records under {str(out)!r}: run `train` first")
+    fig, axes = plt.subplots(1, len(scenarios), figsize=(5.5 * len(scenarios), 4), squeeze=False)
+    colours = {"mappo": "tab:blue", "ippo": "tab:green", "qmix": "tab:red"}
+    for ax, sdir in zip(axes[0], scenarios):
+        for f in sorted(sdir.glob("*.json")):
+            run = json.loads(f.read_text())
+            c = [p for p in run["curve"] if p["train_eta"] == p["train_eta"]]
+            ax.plot(
+                [p["world_steps"] for p in c],
+                [p["train_eta"] for p in c],
+                color=colours.get(run["algorithm"], "tab:gray"),
+                alpha=0.8,
+                label=f"{run['algorithm']} (training episodes)" if run["seed"] == 0 else None,
+            )
+        suite = _suite_records(sdir.name)
+        for name, style in (("ceda", "-"), ("smart_nnpw+relocate", ":"), ("pyvrp", "--")):
+            if name in suite:
+                eta = float(np.mean([r["eta"] for r in suite[name]]))
+                ax.axhline(eta, color="k", ls=style, lw=1, label=f"{name} (seeds 0–99)")
+        ax.axvline(CEDA_WORLD_STEPS, color="gray", lw=0.8)
+        ax.set_title(f"{sdir.name}: BenchMARL defaults, ceda's choices and budget")
+        ax.set_xlabel("world steps")
+        ax.set_ylabel("η")
+        ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 # ---------------------------------------------------------------------------- CLI
 
 
@@ -262,12 +302,15 @@ def main(argv: list[str] | None = None) -> int:
     one.add_argument("--out", default="docs/results/marl_benchmarl")
     tb = sub.add_parser("table", help="the comparison table from the runs' records")
     tb.add_argument("--out", default="docs/results/marl_benchmarl")
+    tb.add_argument("--figure", default=None, help="also draw the learning curves here")
     a = ap.parse_args(argv)
     out = Path(a.out)
     if a.cmd == "table":
         rows = table(out)
         write_text_atomic(out / "table.json", json.dumps(rows, indent=1) + "\n")
         print(markdown(rows))
+        if a.figure:
+            curves_figure(out, Path(a.figure))
         return 0
     from ceda.marl.benchmarl_task import CedaTask
 
