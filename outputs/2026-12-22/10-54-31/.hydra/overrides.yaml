@@ -1,0 +1,3 @@
+- algorithm=ippo
+- task=ceda/baseline
+- task.reward=gold
