@@ -23,24 +23,12 @@ from ceda.agents.worlds import scenario_config
 from ceda.config import write_text_atomic
 from ceda.env.core import VecDroneDeliveryEnv
 from ceda.marl.benchmarl_task import REWARDS
-from ceda.marl.torchrl_env import CedaTorchEnv
-
-
-def _random_legal(seed: int):
-    gen = torch.Generator().manual_seed(seed)
-
-    def policy(td):
-        mask = td.get(("agents", "action_mask"))
-        u = torch.rand(mask.shape, generator=gen).masked_fill(~mask, -1.0)
-        td.set(("agents", "action"), u.argmax(-1))
-        return td
-
-    return policy
+from ceda.marl.torchrl_env import CedaTorchEnv, random_legal
 
 
 def native(cfg, space: str, b: int, steps: int) -> float:
     env = CedaTorchEnv(cfg, num_envs=b, action_space=space, seed=0)
-    policy = _random_legal(0)
+    policy = random_legal(0)
     env.rollout(10, policy=policy, break_when_any_done=False)
     t = time.perf_counter()
     td = env.rollout(steps, policy=policy, break_when_any_done=False)

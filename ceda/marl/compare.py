@@ -52,20 +52,11 @@ BESIDE = ("ceda", "smart_edf", "smart_nnpw", "smart_edf+relocate", "smart_nnpw+r
 def world_steps_per_decision(scenario: str, seed: int) -> float:
     """Mean world steps of one choice-space step under uniformly random legal choices (a
     first guess of frames for the budget; the run itself counts the real world steps)."""
-    import torch
-
     from ceda.marl.benchmarl_task import TaskConfig, make_env
+    from ceda.marl.torchrl_env import random_legal
 
     env = make_env(TaskConfig(scenario=scenario), 8, seed + 10**5, "cpu")
-    gen = torch.Generator().manual_seed(seed)
-
-    def random_legal(td):
-        mask = td.get(("agents", "action_mask"))
-        u = torch.rand(mask.shape, generator=gen).masked_fill(~mask, -1.0)
-        td.set(("agents", "action"), u.argmax(-1))
-        return td
-
-    td = env.rollout(100, policy=random_legal, break_when_any_done=False)
+    td = env.rollout(100, policy=random_legal(seed), break_when_any_done=False)
     return float(td.get(("next", "world_steps")).float().mean())
 
 

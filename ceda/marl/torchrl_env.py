@@ -41,6 +41,20 @@ from ceda.errors import CedaError
 from ceda.marl.drivers import make_driver
 
 
+def random_legal(seed: int):
+    """A TorchRL policy that picks uniformly among each drone's legal actions (seeded):
+    the floor for rollouts, benchmarks and budget guesses."""
+    gen = torch.Generator().manual_seed(seed)
+
+    def policy(td: TensorDictBase) -> TensorDictBase:
+        mask = td.get(("agents", "action_mask"))
+        u = torch.rand(mask.shape, generator=gen).masked_fill(~mask, -1.0)
+        td.set(("agents", "action"), u.argmax(-1))
+        return td
+
+    return policy
+
+
 class CedaTorchEnv(EnvBase):
     """``num_envs`` worlds of ``config`` as one batched TorchRL environment."""
 
