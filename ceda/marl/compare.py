@@ -46,7 +46,16 @@ CEDA_WORLD_STEPS = 371_571 + 260_058
 ALGORITHMS = ("mappo", "ippo", "qmix", "vdn", "iql")
 EVAL_SEED, EVAL_EPISODES = 0, 100
 SUITE_FILES = {"hard": "docs/results/suite_hard.json", "paper": "docs/results/suite_paper.json"}
-BESIDE = ("ceda", "smart_edf", "smart_nnpw", "smart_edf+relocate", "smart_nnpw+relocate", "pyvrp")
+BESIDE = (
+    "ceda",
+    "smart_edf",
+    "smart_nnpw",
+    "smart_edf+relocate",
+    "smart_nnpw+relocate",
+    "pyvrp",
+    "pyvrp+relocate",
+    "pyvrp_msa",
+)
 
 
 def world_steps_per_decision(scenario: str, seed: int) -> float:
