@@ -255,7 +255,7 @@ def curves_figure(out: Path, path: Path) -> None:
                 label=f"{run['algorithm']} (training episodes)" if run["seed"] == 0 else None,
             )
         suite = _suite_records(sdir.name)
-        for name, style in (("ceda", "-"), ("smart_nnpw+relocate", ":"), ("pyvrp", "--")):
+        for name, style in (("ceda", "-"), ("smart_nnpw+relocate", ":"), ("pyvrp+relocate", "--")):
             if name in suite:
                 eta = float(np.mean([r["eta"] for r in suite[name]]))
                 ax.axhline(eta, color="k", ls=style, lw=1, label=f"{name} (seeds 0–99)")
