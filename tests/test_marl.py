@@ -121,7 +121,7 @@ def test_the_benchmarl_task_trains_on_the_training_namespace_only():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algorithm", ["mappo", "qmix"])
+@pytest.mark.parametrize("algorithm", ["mappo", "qmix", "vdn"])
 def test_a_tiny_benchmarl_run_completes_and_its_policy_plays_the_world(algorithm, tmp_path):
     pytest.importorskip("benchmarl", reason="the [marl] extra is not installed")
     from benchmarl.algorithms import algorithm_config_registry
