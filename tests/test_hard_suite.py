@@ -111,7 +111,13 @@ def test_the_best_online_policy_is_taken_over_every_registered_online_policy():
 
 
 def test_paper_scenarios_are_unchanged_and_the_suites_are_one_table():
-    assert SUITES == {"paper": PAPER_SCENARIOS, "hard": HARD_SCENARIOS}
+    from ceda import random_suite
+
+    assert SUITES == {
+        "paper": PAPER_SCENARIOS,
+        "hard": HARD_SCENARIOS,
+        "random": random_suite.NAMES,
+    }
     assert PAPER_SCENARIOS == (
         "baseline",
         "high_network_stress",
