@@ -190,12 +190,13 @@ def test_benchmarl_s_hydra_command_line_runs_a_ceda_task(tmp_path):
         "experiment.on_policy_n_minibatch_iters=1", "experiment.evaluation=false",
         f"experiment.save_folder={tmp_path}", f"hydra.run.dir={tmp_path}/hydra",
     ]  # fmt: skip
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "Task: ceda/baseline" in res.stdout
     assert "action_space: primitive" in res.stdout
     assert list(tmp_path.glob("ippo_baseline_mlp_*")), "BenchMARL wrote no experiment folder"
-    bad = subprocess.run([*cmd[:3], "algorithm=ippo", "task=ceda/baseline", "task.reward=gold"],
-                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    bad_cmd = [*cmd[:3], "algorithm=ippo", "task=ceda/baseline", "task.reward=gold",
+               f"hydra.run.dir={tmp_path}/hydra_bad"]  # fmt: skip
+    bad = subprocess.run(bad_cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert bad.returncode != 0
     assert "reward = 'gold': choose one of ['ceda', 'paper']" in bad.stderr

@@ -1,3 +1,0 @@
-- algorithm=ippo
-- task=ceda/baseline
-- task.reward=gold
