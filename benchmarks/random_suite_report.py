@@ -155,7 +155,14 @@ def figure(rep: dict[str, Any], path: Path) -> None:
     hx.hist(y, bins=15, orientation="horizontal", color="tab:gray")
     hx.axhline(0.0, color="k", lw=0.8)
     hx.set_xlabel("worlds")
-    fig.suptitle(f"random suite: {len(rows)} worlds, {rep['episodes']} episodes each")
+    among = (
+        "every online planner"
+        if set(rep["online"]) >= set(ONLINE) - {rep["policy"]}
+        else "the best of " + ", ".join(rep["online"])
+    )
+    fig.suptitle(
+        f"random suite: {len(rows)} worlds, {rep['episodes']} episodes each; against {among}"
+    )
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)

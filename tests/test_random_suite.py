@@ -130,3 +130,13 @@ def test_evaluate_plays_the_random_suite_on_its_own_seeds(tmp_path):
     }
     with pytest.raises(SystemExit, match="'ceda' did not run"):
         mod.report(doc, "ceda")
+
+
+def test_a_suite_of_many_worlds_prints_a_row_per_world():
+    """60 columns do not fit a terminal: beyond eight scenarios the table turns."""
+    from ceda.experiments.suite import rich_table
+
+    doc = json.loads((ROOT / "docs/results/suite_random_partial.json").read_text())
+    table = rich_table(doc)
+    assert [c.header for c in table.columns] == ["scenario", *doc["policies"]]
+    assert table.row_count == rs.K

@@ -250,6 +250,9 @@ def evaluate_suite(
     return doc
 
 
+WIDE = 8  # scenarios beyond which the printed table has a row per scenario
+
+
 def rich_table(doc: dict[str, Any]) -> Any:
     from rich.table import Table
 
@@ -259,6 +262,11 @@ def rich_table(doc: dict[str, Any]) -> Any:
         f"{doc['seed']}..{last} (mean ± 95% CI)"
     )
     header, rows = table_rows(doc)
+    if len(header) - 1 > WIDE:  # many scenarios (the random suite's 60): a row each
+        header, rows = (
+            ["scenario", *(r[0] for r in rows)],
+            [[header[j], *(r[j] for r in rows)] for j in range(1, len(header))],
+        )
     for i, col in enumerate(header):
         table.add_column(col, justify="left" if i == 0 else "right", style="bold" if i == 0 else "")
     for row in rows:
