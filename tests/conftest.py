@@ -82,3 +82,18 @@ def quiet_env() -> VecDroneDeliveryEnv:
     env = VecDroneDeliveryEnv(1, quiet_config(), seed=0, autoreset=False)
     clear_patients(env)
     return env
+
+
+def unflown_record(cfg: EnvConfig, seed: int, steps: int, policy_name: str = "smart_edf") -> dict:
+    """The world of episode ``seed`` stepped ``steps`` times by ``policy_name`` without
+    vehicles, scored as it stands (what a flown episode's record must equal)."""
+    from ceda.env.metrics import episode_record
+    from ceda.policies.base import make_policy
+
+    policy = make_policy(policy_name)
+    env = VecDroneDeliveryEnv(1, cfg, seed=[seed], autoreset=False)
+    policy.reset(env)
+    obs = env.observations
+    for _ in range(steps):
+        obs = env.step(policy.act(obs, env)).obs
+    return episode_record(cfg, env.state.take(np.array([0])), 0)

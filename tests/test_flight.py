@@ -38,6 +38,7 @@ from ceda.flight.vehicle import (
     SimMultirotor,
 )
 from ceda.policies import make_policy
+from tests.conftest import unflown_record
 
 runner = CliRunner()
 
@@ -782,20 +783,6 @@ def test_the_fixed_world_starts_flying_its_vehicles_pass_the_start_at_its_pace()
 # ---------------------------------------------------------------------- fleets beyond two
 
 
-def _unflown_record(policy_name: str, cfg: EnvConfig, seed: int, steps: int) -> dict:
-    """The world stepped ``steps`` times without vehicles, scored as it stands."""
-    from ceda.env.core import VecDroneDeliveryEnv
-    from ceda.env.metrics import episode_record
-
-    policy = make_policy(policy_name)
-    env = VecDroneDeliveryEnv(1, cfg, seed=[seed], autoreset=False)
-    policy.reset(env)
-    obs = env.observations
-    for _ in range(steps):
-        obs = env.step(policy.act(obs, env)).obs
-    return episode_record(cfg, env.state.take(np.array([0])), 0)
-
-
 @pytest.mark.parametrize("scenario", ["incident_clusters", "wide_area"])  # N = 4, N = 6
 def test_fleets_of_four_and_six_fly_in_layers_and_the_world_is_the_unflown_one(scenario):
     cfg = EnvConfig.scenario(scenario)
@@ -807,7 +794,7 @@ def test_fleets_of_four_and_six_fly_in_layers_and_the_world_is_the_unflown_one(s
     assert log.aborted is None and log.ticks == 80
     steps = log.record["steps"]
     assert 40 <= steps <= 80  # the world held on some ticks, never stepped differently
-    assert log.record == _unflown_record("smart_edf", cfg, 0, steps)
+    assert log.record == unflown_record(cfg, 0, steps)
     s = log.summary()
     assert s["collisions"] == 0
     assert s["vehicles_landed"] == 1.0 and all(v.on_ground and not v.armed for v in be.vehicles)

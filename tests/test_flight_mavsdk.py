@@ -41,6 +41,7 @@ from ceda.flight.sitl import (
     start_test_vehicles,
 )
 from ceda.policies import make_policy
+from tests.conftest import unflown_record
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # mavsdk 3.17 internals
 
@@ -255,20 +256,6 @@ class _Slow:
         return self.inner.act(obs, env)
 
 
-def _unflown_record(cfg: EnvConfig, seed: int, steps: int) -> dict:
-    """Smart EDF's world stepped ``steps`` times without vehicles, scored as it stands."""
-    from ceda.env.core import VecDroneDeliveryEnv
-    from ceda.env.metrics import episode_record
-
-    policy = make_policy("smart_edf")
-    env = VecDroneDeliveryEnv(1, cfg, seed=[seed], autoreset=False)
-    policy.reset(env)
-    obs = env.observations
-    for _ in range(steps):
-        obs = env.step(policy.act(obs, env)).obs
-    return episode_record(cfg, env.state.take(np.array([0])), 0)
-
-
 def _fly_rig(rig: Rig, policy, fc: FlightConfig, seed: int = 0):
     async def main():
         await rig.backend.connect()
@@ -300,7 +287,7 @@ def test_a_slow_first_decision_flies_the_fixed_world_without_a_failsafe(rig):
     assert log.start == ["full", "full"] and log.ticks == 30
     executed = int(log.arrays()["env_step"][-1])
     assert executed >= 25  # the world kept its 4 Hz (a tick may wait for a late step)
-    assert log.record == _unflown_record(rig.cfg, 0, executed)
+    assert log.record == unflown_record(rig.cfg, 0, executed)
     assert all(v.vehicle.on_ground and not v.vehicle.armed for v in rig.vehicles)
 
 
@@ -315,7 +302,7 @@ def test_a_policy_that_stalls_every_call_is_reported_as_overruns_not_lost_teleme
     assert log.overruns >= log.overrun_why["policy"]
     executed = int(log.arrays()["env_step"][-1])
     assert executed < log.ticks
-    assert log.record == _unflown_record(rig.cfg, 0, executed)  # later, never different
+    assert log.record == unflown_record(rig.cfg, 0, executed)  # later, never different
     s = log.summary()
     assert s["overrun_why"]["policy"] == log.overrun_why["policy"]
     assert s["vehicles_down"] == [True, True]

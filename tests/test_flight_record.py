@@ -16,11 +16,9 @@ from typer.testing import CliRunner
 
 from ceda.cli.main import app
 from ceda.config import EnvConfig
-from ceda.env.core import VecDroneDeliveryEnv
-from ceda.env.metrics import episode_record
 from ceda.flight import Coordinator
 from ceda.flight.vehicle import SimMultirotor
-from ceda.policies import make_policy
+from tests.conftest import unflown_record
 
 runner = CliRunner()
 FIGURES = ("trajectories", "tracking_error", "conditions")
@@ -29,18 +27,6 @@ FIGURES = ("trajectories", "tracking_error", "conditions")
 def _fly(out: Path, *extra: str):
     args = ["fly", "--policy", "smart_edf", "--episodes", "1", "--seed", "2", "--out", str(out)]
     return runner.invoke(app, [*args, *extra])
-
-
-def _unflown_record(seed: int, steps: int) -> dict:
-    """The world stepped ``steps`` times without vehicles, scored as it stands."""
-    cfg = EnvConfig()
-    policy = make_policy("smart_edf")
-    env = VecDroneDeliveryEnv(1, cfg, seed=[seed], autoreset=False)
-    policy.reset(env)
-    obs = env.observations
-    for _ in range(steps):
-        obs = env.step(policy.act(obs, env)).obs
-    return episode_record(cfg, env.state.take(np.array([0])), 0)
 
 
 def _written(out: Path) -> dict:
@@ -121,5 +107,5 @@ def test_an_interrupted_run_writes_the_record_of_its_last_executed_step(
     # the world's record at the step the vehicles executed last, not the lookahead's
     executed = int(np.load(tmp_path / "trajectories.npz")["nominal/0/env_step"][-1])
     assert 20 <= executed <= ep["ticks"]
-    record = _unflown_record(2, executed)
+    record = unflown_record(EnvConfig(), 2, executed)
     assert {k: ep[k] for k in record} == json.loads(json.dumps(record))

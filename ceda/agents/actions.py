@@ -259,13 +259,11 @@ class DecisionClock:
         # a held choice that turned illegal always forces a new decision
         held = np.take_along_axis(legal, self.choice[..., None], axis=-1)[..., 0]
         due |= ~held.all(axis=1)
-        if live is not None:
-            due &= live
-            self.legal = np.where(live[:, None, None], legal, self.legal)
-            self.age = np.where(due, 1, np.where(live, self.age + 1, self.age))
-            return due
-        self.legal = legal.copy()
-        self.age = np.where(due, 1, self.age + 1)
+        if live is None:
+            live = np.ones(b, dtype=bool)
+        due &= live
+        self.legal = np.where(live[:, None, None], legal, self.legal)
+        self.age = np.where(due, 1, np.where(live, self.age + 1, self.age))
         return due
 
     def hold(self, due: np.ndarray, fresh: np.ndarray) -> np.ndarray:

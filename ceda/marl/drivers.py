@@ -148,11 +148,8 @@ class ChoiceDriver:
                 f"choices must be int64{list(self.choice.shape)} in [0, {self.n_actions - 1}], "
                 f"got shape {list(choice.shape)} and range [{choice.min()}, {choice.max()}]"
             )
-        legal = self.space.legal(env)
-        ok = np.take_along_axis(legal, choice[..., None], axis=-1)[..., 0]
-        bad = ~ok & live[:, None] & ~env.state.landed
-        self.illegal += int(bad.sum())
-        self.choice = self.clock.hold(live, np.where(ok, choice, self.space.hold))
+        fresh = self._legal_or_hold(choice, self.space.legal(env), env.state.landed, live)
+        self.choice = self.clock.hold(live, fresh)
         decided, running = live.copy(), live.copy()
         total = np.zeros(self.choice.shape)
         steps = np.zeros(b, np.int64)
@@ -178,6 +175,22 @@ class ChoiceDriver:
         res.info["metrics"] = metrics
         return total, res, steps
 
+    def _legal_or_hold(
+        self,
+        choice: np.ndarray,
+        legal: np.ndarray,
+        landed: np.ndarray,
+        live: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """``choice`` with its illegal entries flown as hold, counted for airborne drones
+        (of the ``live`` worlds)."""
+        ok = np.take_along_axis(legal, choice[..., None], axis=-1)[..., 0]
+        bad = ~ok & ~landed
+        if live is not None:
+            bad &= live[:, None]
+        self.illegal += int(bad.sum())
+        return np.where(ok, choice, self.space.hold)
+
     def act(self, env: VecDroneDeliveryEnv, choose: Chooser) -> np.ndarray:
         """One world step as ``ceda`` plays it: the worlds whose clocks call a decision
         get ``choose(obs, legal)`` (their rows of :meth:`observe`), the rest keep their
@@ -187,11 +200,9 @@ class ChoiceDriver:
         if due.any():
             obs, legal = self.observe(env)
             w = np.flatnonzero(due)
-            pick = np.asarray(choose(obs[w], legal[w]), np.int64)
-            ok = np.take_along_axis(legal[w], pick[..., None], axis=-1)[..., 0]
-            self.illegal += int((~ok & ~env.state.landed[w]).sum())
             fresh = self.choice.copy()
-            fresh[w] = np.where(ok, pick, self.space.hold)
+            pick = np.asarray(choose(obs[w], legal[w]), np.int64)
+            fresh[w] = self._legal_or_hold(pick, legal[w], env.state.landed[w])
             self.choice = self.clock.hold(due, fresh)
         return self.space.to_moves(self.choice, env, due)
 
