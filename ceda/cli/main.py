@@ -441,12 +441,13 @@ def bench_cmd(
 
 def _register_modules() -> None:
     # commands that live in their own modules
-    from ceda.cli import fly, replay, reproduce, train_set
+    from ceda.cli import fly, replay, reproduce, train_imitate, train_set
 
     fly.register(app)
     replay.register(app)
     reproduce.register(app)
     train_set.register(app)
+    train_imitate.register(app)
 
 
 _register_modules()
