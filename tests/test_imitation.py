@@ -10,8 +10,8 @@ import torch
 from typer.testing import CliRunner
 
 from ceda.agents.imitation import (
-    ImitationConfig,
     Aggregate,
+    ImitationConfig,
     fy_loss,
     label_sets,
     labelled_episodes,
