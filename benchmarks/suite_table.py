@@ -7,6 +7,8 @@ solve-time files of ``benchmarks/vrp_solve_times.py``).
     .venv/bin/python benchmarks/suite_table.py --section planners
     .venv/bin/python benchmarks/suite_table.py --section gap    # benchmarks/oracle_gap.py
     .venv/bin/python benchmarks/suite_table.py --section versus --policy ceda  # paired
+    .venv/bin/python benchmarks/suite_table.py --section versus --policy P \\
+        --extra suite_hard_P.json   # P evaluated later on the same seeds, joined in
 """
 
 from __future__ import annotations
@@ -74,9 +76,10 @@ def versus_table(doc: dict, name: str) -> list[str]:
     paired per-episode differences (same seeds), mean ± 95 % CI."""
     lines = [
         f"| scenario | η {name} | best online | η best online | {name} − best online "
-        f"(paired 95 % CI) | oracle − {name} |",
-        "|---|---:|---|---:|---:|---:|",
+        f"(paired 95 % CI) | oracle − {name} | gap closed |",
+        "|---|---:|---|---:|---:|---:|---:|",
     ]
+    closed = []
     for s in doc["scenarios"]:
         res, best = doc["results"][s], doc["calibration"][s]["best_online"]
 
@@ -87,12 +90,28 @@ def versus_table(doc: dict, name: str) -> list[str]:
         diff = mean_ci([a - b for a, b in zip(ours, etas(best), strict=True)])
         up = mean_ci([a - b for a, b in zip(etas("oracle"), ours, strict=True)])
         half = (diff["ci95_high"] - diff["ci95_low"]) / 2
+        # the share of the gap from the best online policy to the oracle closed (< 0: below)
+        gap = doc["calibration"][s]["gap"]["mean"]
+        closed.append(diff["mean"] / gap if gap else float("nan"))
         lines.append(
             f"| `{s}` | {ci(res[name]['summary']['eta'])} | {best} "
             f"| {ci(res[best]['summary']['eta'])} | {diff['mean']:+.3f} ± {half:.3f} "
-            f"| {ci(up)} |"
+            f"| {ci(up)} | {closed[-1]:+.0%} |"
         )
+    lines.append(f"| mean | | | | | | {sum(closed) / len(closed):+.0%} |")
     return lines
+
+
+def join(doc: dict, extra: dict) -> dict:
+    """``doc`` with the policies of ``extra`` (a run on the same scenarios and seeds)."""
+    if extra["seeds"] != doc["seeds"] or extra["scenarios"] != doc["scenarios"]:
+        raise SystemExit(
+            f"--extra ran scenarios {extra['scenarios']} on seeds {extra['seeds']}, "
+            f"not {doc['scenarios']} on {doc['seeds']}: the pairing needs the same"
+        )
+    for s in doc["scenarios"]:
+        doc["results"][s] |= extra["results"][s]
+    return doc
 
 
 def detail_table(doc: dict, metrics: tuple[str, ...]) -> list[str]:
@@ -173,13 +192,17 @@ def main() -> None:
     parser.add_argument("--section", default="hard", choices=("hard", "planners", "gap", "versus"))
     parser.add_argument("--policy", default="ceda", help="with --section versus")
     parser.add_argument("--json", default="suite_hard.json", help="file under docs/results/")
+    parser.add_argument("--extra", help="another run's JSON under docs/results/ to join in")
     args = parser.parse_args()
     if args.section == "planners":
         lines = planners_table()
     elif args.section == "gap":
         lines = gap_table()
     elif args.section == "versus":
-        lines = versus_table(load(args.json), args.policy)
+        doc = load(args.json)
+        if args.extra:
+            doc = join(doc, load(args.extra))
+        lines = versus_table(doc, args.policy)
     else:
         doc = load(args.json)
         metrics = ("delivered", "unserved_w3", "landed_all", "mean_latency", "steps")

@@ -75,6 +75,37 @@ def test_labels_follow_the_oracles_route_heads() -> None:
     assert checked["active"] > 20 and checked["pending"] > 0
 
 
+def test_with_a_planner_the_plan_is_labelled_where_it_agrees_or_the_oracle_idles() -> None:
+    world = scenario_config("golden_hour", RewardConfig())
+    env = VecDroneDeliveryEnv(2, world, seed=[5, 6], autoreset=False)
+    oracle = resolve_policy("oracle", world)
+    oracle.reset(env)
+    learner = SetPolicy(SetQNetwork(mix=False, plan=True), planner="smart_nnpw+relocate")
+    learner.reset(env)
+    obs = env.observations
+    agreed = idle = 0
+    for _ in range(60):
+        moves = oracle.act(obs, env)
+        _, _, _, legal = learner.decide(env)
+        labels = label_sets(oracle, env, learner, legal)
+        s, space = env.state, learner.space
+        pending = (s.status == PatientStatus.PENDING).any(1)
+        for e in range(2):
+            for i, route in enumerate(oracle.routes(e)):
+                if s.landed[e, i] or oracle._returning[e, i]:
+                    continue
+                if route and s.status[e, route[0]] == PatientStatus.ACTIVE:
+                    j = route[0]
+                    assert labels[e, i, space.plan] == (space.plan_patient[e, i] == j)
+                    agreed += int(space.plan_patient[e, i] == j)
+                elif not route and pending[e]:
+                    assert labels[e, i, space.plan]
+                    idle += 1
+        learner.execute(learner.choice, np.ones(2, bool), env)
+        obs = env.step(moves).obs
+    assert agreed > 10 and idle > 0
+
+
 def test_fy_loss_is_the_softmax_likelihood_of_the_label_set() -> None:
     q = torch.tensor([[2.0, 0.5, -1.0, 3.0]])
     legal = torch.tensor([[True, True, True, False]])

@@ -43,7 +43,7 @@ import torch
 
 from ceda.agents.checkpoint import load_checkpoint, save_checkpoint
 from ceda.agents.set_network import SetQNetwork
-from ceda.agents.set_policy import SetPolicy, set_payload
+from ceda.agents.set_policy import SetPolicy, set_payload, set_sizes
 from ceda.agents.set_train import VALIDATION, start_from
 from ceda.agents.tokens import F_PARTNER, F_PATIENT, Tokens
 from ceda.agents.worlds import scenario_config
@@ -55,7 +55,6 @@ from ceda.experiments.definitions import file_digest
 
 _ACTIVE = int(PatientStatus.ACTIVE)
 _PENDING = int(PatientStatus.PENDING)
-K_STAGES = 5
 # the aggregate's padding; training and validation worlds are capped to fit it
 M_PAD, P_PAD = 64, 15
 # random training / validation worlds: their own entropy, never the random suite's
@@ -70,6 +69,11 @@ class ImitationConfig:
     jobs_per_round: int = 8  # each a fresh world draw
     episodes_per_job: int = 2
     expert: str = "oracle"
+    # who labels the drones the expert leaves idle while patients may come ("": hold)
+    fallback: str = "smart_nnpw+relocate"
+    # a scheduler whose target is one more choice, "follow the plan" ("": none); it is then
+    # the fallback too
+    planner: str = ""
     expert_share: float = 0.25  # of the jobs after round 0, still flown by the expert
     init: str = ""  # a token-set checkpoint to start from; "" starts fresh
     d: int = 64
@@ -131,6 +135,16 @@ class ImitationConfig:
                 f"expert = {self.expert!r} is unknown: choose oracle, pyvrp+relocate or "
                 "smart_nnpw+relocate"
             )
+        if self.fallback not in ("", "smart_nnpw+relocate", "smart_edf+relocate"):
+            raise ConfigError(
+                f"fallback = {self.fallback!r} is unknown: choose '', smart_nnpw+relocate "
+                "or smart_edf+relocate"
+            )
+        if self.planner not in ("", "smart_nnpw+relocate", "smart_edf+relocate"):
+            raise ConfigError(
+                f"planner = {self.planner!r} is unknown: choose '', smart_nnpw+relocate "
+                "or smart_edf+relocate"
+            )
         if self.backend not in ("local", "ray"):
             raise ConfigError(f"backend = {self.backend!r} is unknown: choose local or ray")
 
@@ -180,12 +194,18 @@ def validation_worlds(cfg: ImitationConfig, reward: RewardConfig) -> dict[str, E
 
 
 def label_sets(
-    expert: Any, env: VecDroneDeliveryEnv, policy: SetPolicy, legal: np.ndarray
+    expert: Any,
+    env: VecDroneDeliveryEnv,
+    policy: SetPolicy,
+    legal: np.ndarray,
+    fallback: Any = None,
 ) -> np.ndarray:
     """``bool[B, N, A]``: per drone, the choices of ``policy``'s space that fly where the
     expert would. The expert's route head, if active: that patient; if still to spawn (a
-    clairvoyant expert): the waiting choices (hold, stages) nearest its cell; no route
-    while patients may come: hold (or land where legal); nothing left: land."""
+    clairvoyant expert): the waiting choices (hold, stages) nearest its cell; nothing left
+    to serve: land. A drone the expert leaves idle while patients may still come is
+    labelled by ``fallback`` (a scheduler, whose claim or waiting cell it takes), else
+    with hold (or land where legal)."""
     space = policy.space
     assert space is not None
     s, w = env.state, env.cfg.width
@@ -193,26 +213,51 @@ def label_sets(
     out = np.zeros((b, n, space.n), bool)
     here = s.pos[..., 1] * w + s.pos[..., 0]
     # the waiting choices and their cells: hold (the current cell), then the stages
-    wait_idx = np.array([space.hold, *range(space.hold + 1, space.land)])
+    wait_idx = np.array([space.hold, *range(space.hold + 1, space.hold + 1 + space.k)])
     returning = getattr(expert, "_returning", np.zeros((b, n), bool))
+    planned = space.planner is not None
+    if planned:  # the plan is the fallback: "follow the plan" where the expert idles
+        fallback = None
+        plan_j, plan_cell = space.plan_patient, space.plan_cell
+        zone = env.zones[:, 1] * w + env.zones[:, 0]
+    claims = getattr(fallback, "_claims", None)
+    reloc = getattr(fallback, "_reloc", None)
+
+    def wait_near(e: int, i: int, cell: int) -> None:
+        cells = np.concatenate([[here[e, i]], space.stages[e]])
+        idx = wait_idx
+        if planned and plan_j[e, i] < 0:  # the plan's waiting cell is a waiting choice
+            cells, idx = np.append(cells, plan_cell[e, i]), np.append(wait_idx, space.plan)
+        d = np.abs(cells % w - cell % w) + np.abs(cells // w - cell // w)
+        out[e, i, idx[d == d.min()]] = True
+
     for e in range(b):
         pending = (s.status[e] == _PENDING).any()
         active = (s.status[e] == _ACTIVE).any()
         routes = _routes(expert, e, n)
-        wait_cells = np.concatenate([[0], space.stages[e]])
         for i in range(n):
             if s.landed[e, i]:
                 continue
             head = routes[i][0] if routes[i] else -1
             if returning[e, i] or (head < 0 and not pending and not active):
                 out[e, i, space.land if legal[e, i, space.land] else space.hold] = True
+                if planned and plan_j[e, i] < 0 and plan_cell[e, i] == zone[i] and not pending:
+                    out[e, i, space.plan] = True  # the plan flies home and lands too
             elif head >= 0 and s.status[e, head] == _ACTIVE and legal[e, i, head]:
                 out[e, i, head] = True
+                if planned and plan_j[e, i] == head:
+                    out[e, i, space.plan] = True
             elif head >= 0 and s.status[e, head] == _PENDING:
-                wait_cells[0] = here[e, i]
                 cx, cy = s.roster.cell[e, head]
-                d = np.abs(wait_cells % w - cx) + np.abs(wait_cells // w - cy)
-                out[e, i, wait_idx[d == d.min()]] = True
+                wait_near(e, i, int(cy * w + cx))
+            elif planned:
+                out[e, i, space.plan] = True
+                if plan_j[e, i] >= 0:
+                    out[e, i, plan_j[e, i]] = True
+            elif claims is not None and claims[e, i] >= 0 and legal[e, i, claims[e, i]]:
+                out[e, i, claims[e, i]] = True
+            elif reloc is not None and reloc.target[e, i] >= 0:
+                wait_near(e, i, int(reloc.cells[e, reloc.target[e, i]]))
             else:
                 out[e, i, space.hold] = True
                 out[e, i, space.land] = legal[e, i, space.land]
@@ -235,7 +280,7 @@ def _routes(expert: Any, e: int, n: int) -> list[list[int]]:
 
 def _pad(t: Tokens, legal: np.ndarray, labels: np.ndarray, rows: tuple) -> dict[str, np.ndarray]:
     """Rows ``(world, drone)`` of tokens, legality and labels, padded to ``M_PAD`` patients
-    and ``P_PAD`` partners (choice order: patients, then hold, stages, land)."""
+    and ``P_PAD`` partners (choice order: patients, then hold, stages, [plan,] land)."""
     e, i = rows
     m, p = t.patients.shape[2], t.partners.shape[2]
     r = len(e)
@@ -246,8 +291,8 @@ def _pad(t: Tokens, legal: np.ndarray, labels: np.ndarray, rows: tuple) -> dict[
         "stages": t.stages[e, i],
         "partners": np.zeros((r, P_PAD, F_PARTNER), np.float32),
         "partner_mask": np.zeros((r, P_PAD), bool),
-        "legal": np.zeros((r, M_PAD + K_STAGES + 2), bool),
-        "label": np.zeros((r, M_PAD + K_STAGES + 2), bool),
+        "legal": np.zeros((r, M_PAD + legal.shape[-1] - m), bool),
+        "label": np.zeros((r, M_PAD + legal.shape[-1] - m), bool),
     }
     out["patients"][:, :m] = t.patients[e, i]
     out["patient_mask"][:, :m] = t.patient_mask[e, i]
@@ -265,6 +310,8 @@ def labelled_episodes(
     net: SetQNetwork | None,
     expert_name: str = "oracle",
     decide_every: int = 10,
+    fallback_name: str = "",
+    planner: str = "",
 ) -> dict[str, Any]:
     """Episodes of ``world`` on ``seeds`` played together, flown by ``net`` (greedy) or,
     when ``net`` is None, by the expert; every airborne drone's decision labelled with the
@@ -278,8 +325,13 @@ def labelled_episodes(
     obs = env.reset_worlds(list(range(b)), seeds)
     expert = resolve_policy(expert_name, world)
     expert.reset(env)
+    fallback = resolve_policy(fallback_name, world) if fallback_name else None
+    if fallback is not None:
+        fallback.reset(env)
     flies_expert = net is None
-    learner = SetPolicy(net if net is not None else SetQNetwork(), decide_every=decide_every)
+    if net is None:
+        net = SetQNetwork(mix=False, plan=bool(planner))  # tokens only: the expert flies
+    learner = SetPolicy(net, decide_every=decide_every, planner=planner)
     learner.reset(env)
     chunks: list[dict[str, np.ndarray]] = []
     agree: list[np.ndarray] = []
@@ -287,10 +339,12 @@ def labelled_episodes(
     records: list[dict[str, Any] | None] = [None] * b
     while live.any():
         expert_moves = expert.act(obs, env)  # every step: its plan follows the world
+        if fallback is not None:
+            fallback.act(obs, env)
         before = learner.choice.copy()
         choice, decided, t, legal = learner.decide(env)
         if t is not None:
-            labels = label_sets(expert, env, learner, legal)
+            labels = label_sets(expert, env, learner, legal, fallback)
             due = decided[:, None] & live[:, None] & ~env.state.landed
             due &= ~learner.space.returning  # type: ignore[union-attr]
             rows = np.nonzero(due)
@@ -318,8 +372,9 @@ def labelled_episodes(
 def labels_job(spec: dict[str, Any]) -> dict[str, Any]:
     """The backends' ``labels`` job: ``env`` (an EnvConfig dict), ``seeds``, ``model`` (a
     token-set checkpoint path whose network flies, or ``""``: the expert flies),
-    ``expert`` and ``decide_every``. Returns :func:`labelled_episodes`'s result (NumPy
-    arrays: this job's results are not cached as JSON)."""
+    ``expert``, ``fallback`` (``""``: none) and ``decide_every``. Returns
+    :func:`labelled_episodes`'s result (NumPy arrays: these results are not cached as
+    JSON)."""
     from ceda.experiments.jobs import single_thread
 
     single_thread()
@@ -328,7 +383,7 @@ def labels_job(spec: dict[str, Any]) -> dict[str, Any]:
     net = None
     if spec.get("model"):
         data = load_checkpoint(spec["model"])
-        net = SetQNetwork(int(data["d"]), int(data["heads"]), bool(data.get("mix", True)))
+        net = SetQNetwork(**set_sizes(data, spec["model"]))
         net.load_state_dict(data["model"])
     out = labelled_episodes(
         world,
@@ -336,6 +391,8 @@ def labels_job(spec: dict[str, Any]) -> dict[str, Any]:
         net,
         spec.get("expert", "oracle"),
         int(spec.get("decide_every", 10)),
+        spec.get("fallback", ""),
+        spec.get("planner", ""),
     )
     out["wall_s"] = time.perf_counter() - t0
     return out
@@ -366,6 +423,9 @@ class Aggregate:
     def add(self, rows: dict[str, np.ndarray]) -> None:
         if not rows:
             return
+        for k, v in rows.items():  # a NaN feature would turn every later loss into NaN
+            if v.dtype.kind == "f" and not np.isfinite(v).all():
+                raise ValueError(f"labelled rows hold non-finite {k!r} features")
         if not self.data:
             self.data = {k: v.copy() for k, v in rows.items()}
         else:
@@ -408,7 +468,7 @@ def train_imitation(
     out = Path(out)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    net = SetQNetwork(cfg.d, cfg.heads, mix=False)
+    net = SetQNetwork(cfg.d, cfg.heads, mix=False, plan=bool(cfg.planner))
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     c = ImitationCounters()
     agg = Aggregate(cfg.max_rows)
@@ -424,7 +484,7 @@ def train_imitation(
                 agg.data = {k: z[k] for k in z.files}
     else:
         if cfg.init:
-            start_from(net, cfg.init)
+            start_from(net, cfg.init, widen=True)
         out.mkdir(parents=True, exist_ok=True)
         meta = {"init": cfg.init, "sha256_16": file_digest(cfg.init)} if cfg.init else {}
         write_text_atomic(out / "config.json", json.dumps(asdict(cfg) | meta, indent=1) + "\n")
@@ -447,7 +507,7 @@ def train_imitation(
         while c.rounds_done < cfg.rounds and not (cfg.minutes and wall() >= 60 * cfg.minutes):
             r = c.rounds_done
             learner = out / "learner.pt"
-            save_checkpoint(learner, set_payload(net, {"decide_every": cfg.decide_every}))
+            save_checkpoint(learner, set_payload(net, _execution(cfg)))
             specs = []
             for j in range(cfg.jobs_per_round):
                 world = training_world(rng, cfg, reward)
@@ -459,6 +519,8 @@ def train_imitation(
                         "seeds": [base + i for i in range(cfg.episodes_per_job)],
                         "model": "" if expert_flies else str(learner),
                         "expert": cfg.expert,
+                        "fallback": cfg.fallback,
+                        "planner": cfg.planner,
                         "decide_every": cfg.decide_every,
                     }
                 )
@@ -472,7 +534,7 @@ def train_imitation(
             c.wall_s = wall()
             payload = set_payload(net, {"optimizer": opt.state_dict(), "counters": asdict(c)})
             payload |= {"rng": json.dumps(rng.bit_generator.state), "config": asdict(cfg)}
-            payload |= {"decide_every": cfg.decide_every}
+            payload |= _execution(cfg)
             save_checkpoint(out / "checkpoint.pt", payload)
             if not quiet:
                 print(
@@ -486,6 +548,11 @@ def train_imitation(
         log.close()
     c.wall_s = wall()
     return c
+
+
+def _execution(cfg: ImitationConfig) -> dict[str, Any]:
+    """How the network's choices are flown: trained with, saved with, played with."""
+    return {"decide_every": cfg.decide_every, "planner": cfg.planner}
 
 
 def _collect(backend: Any, specs: list[dict], agg: Aggregate, c: ImitationCounters) -> dict:
@@ -540,7 +607,7 @@ def _validate(
 
     scores = {}
     for name, world in valid.items():
-        policy = SetPolicy(copy.deepcopy(net), decide_every=cfg.decide_every)
+        policy = SetPolicy(copy.deepcopy(net), **_execution(cfg))
         recs = run_episodes(
             policy, world, cfg.eval_episodes, seed=cfg.eval_seed, num_envs=cfg.eval_episodes
         )
@@ -549,7 +616,7 @@ def _validate(
     best = score > c.best_score
     if best:
         c.best_score, c.best_round = score, c.rounds_done
-        payload = set_payload(net, {"counters": asdict(c), "decide_every": cfg.decide_every})
+        payload = set_payload(net, {"counters": asdict(c), **_execution(cfg)})
         save_checkpoint(out / "best.pt", payload)
     row = {
         "round": c.rounds_done,

@@ -32,6 +32,7 @@ from scipy.ndimage import distance_transform_cdt
 
 from ceda.agents.actions import checked_choices
 from ceda.env.types import PatientStatus
+from ceda.errors import CedaError
 from ceda.policies.follower import BatchedFollower
 from ceda.policies.relocation import STAGING_POINTS, staging_cells
 from ceda.policies.schedulers import MARGIN, SAFETY
@@ -63,12 +64,28 @@ class PositionActions:
         points: tuple[tuple[float, float], ...] = STAGING_POINTS,
         calm: bool = False,
         home_waits: bool = False,
+        planner: str = "",
     ) -> None:
         """``low_battery``: ``b_low`` as a fraction of the capacity; ``calm``: staging and
-        hold cells avoid wind cells; ``home_waits``: a refused landing waits by the zone."""
+        hold cells avoid wind cells; ``home_waits``: a refused landing waits by the zone;
+        ``planner``: a scheduler (``smart_nnpw+relocate``) whose target for each drone is
+        one more choice, "follow the plan", just before "land" (see :meth:`plan_cells`)."""
         self.m, self.k = num_patients, len(points)
-        self.n = self.m + self.k + 2
-        self.hold, self.land = self.m, self.m + self.k + 1
+        self.planner_name = planner
+        self.planner = None
+        if planner:
+            from ceda.policies.base import make_policy
+
+            self.planner = make_policy(planner)
+            if not hasattr(self.planner, "_claims"):
+                raise CedaError(f"planner {planner!r} is not a claim-based scheduler")
+        extra = 1 if planner else 0
+        self.n = self.m + self.k + 2 + extra
+        self.hold, self.land = self.m, self.m + self.k + 1 + extra
+        self.plan = self.m + self.k + 1 if planner else -1
+        self.plan_cell = np.zeros((0, 0), np.int64)  # [B, N] the plan's target per drone
+        self.plan_patient = np.zeros((0, 0), np.int64)  # [B, N] its patient, -1 none
+        self._planned_at: tuple[int, bytes] | None = None
         self.points, self.calm, self.home_waits = points, calm, home_waits
         self.low_battery = low_battery
         self.follower: BatchedFollower | None = None
@@ -82,8 +99,15 @@ class PositionActions:
 
     def reset(self, env: VecDroneDeliveryEnv, worlds: np.ndarray | None = None) -> None:
         b, n = env.num_envs, env.num_drones
+        if self.planner is not None:
+            full = worlds is None or self.returning.shape != (b, n)
+            self.planner.reset(env, None if full else worlds)
+            self._planned_at = None
         if self.follower is None or self.returning.shape != (b, n) or worlds is None:
-            self.follower = BatchedFollower(extra=self.k + n)
+            # extra target slots: the stages, each drone's hold cell, each drone's plan cell
+            self.follower = BatchedFollower(extra=self.k + (2 if self.planner else 1) * n)
+            self.plan_cell = np.zeros((b, n), np.int64)
+            self.plan_patient = np.full((b, n), -1, np.int64)
             self.returning = np.zeros((b, n), dtype=bool)
             self.anchor = np.zeros((b, n), np.int64)
             self.stages = np.zeros((b, self.k), np.int64)
@@ -126,8 +150,44 @@ class PositionActions:
         cells = np.concatenate([self.stages, self.anchor], axis=1)
         if self.calm:
             cells = self._calm_of(env)[np.arange(len(cells))[:, None], cells]
+        if self.planner is not None:
+            self.plan_cells(env)
+            cells = np.concatenate([cells, self.plan_cell], axis=1)
         self.follower.extra_cells = cells
         self.follower.sync(env)
+
+    def effective(self, choice: np.ndarray) -> np.ndarray:
+        """``choice`` with "follow the plan" read as the plan's patient where it has one
+        (what partners are told: the patient is taken)."""
+        if self.planner is None or self.plan_patient.shape != choice.shape:
+            return choice
+        return np.where((choice == self.plan) & (self.plan_patient >= 0), self.plan_patient, choice)
+
+    def plan_cells(self, env: VecDroneDeliveryEnv) -> None:
+        """Step the planner once per world step (it keeps its claims between events) and
+        read its target for each drone: its claimed patient's cell, else its waiting cell,
+        else the drone's landing zone (it waits there, or lands when nothing is to come)."""
+        p = self.planner
+        assert p is not None
+        key = (id(env), env.state.t.tobytes() + env.state.status.tobytes())
+        if key == self._planned_at:
+            return
+        self._planned_at = key
+        p.act(None, env)
+        s, w = env.state, env.cfg.width
+        b = s.landed.shape[0]
+        zone = env.zones[:, 1] * w + env.zones[:, 0]  # [N]
+        claim = p._claims
+        ok = (claim >= 0) & ~p._returning
+        pc = s.roster.cell[np.arange(b)[:, None], np.maximum(claim, 0)]
+        cell = np.where(ok, pc[..., 1] * w + pc[..., 0], zone[None, :])
+        r = p._reloc
+        if r is not None:
+            wait = ~ok & ~p._returning & (r.target >= 0)
+            rc = r.cells[np.arange(b)[:, None], np.maximum(r.target, 0)]
+            cell = np.where(wait, rc, cell)
+        self.plan_cell = cell.astype(np.int64)
+        self.plan_patient = np.where(ok, claim, -1)
 
     def _calm_of(self, env: VecDroneDeliveryEnv) -> np.ndarray:
         """``int64[B, H·W]`` nearest calm cells, redone where the world moved its wind
@@ -178,18 +238,34 @@ class PositionActions:
         self.sync(env)
         airborne = ~s.landed
         self.returning |= f.must_return(env, here, ~self.returning, SAFETY, MARGIN)
+        pending = (s.status == _PENDING).any(axis=1)
+        plan_wait = np.zeros_like(choice, dtype=bool)
+        if self.planner is not None:
+            # "follow the plan": its patient, else its waiting cell, else home (hover
+            # there while patients may come, land when none will)
+            plan = choice == self.plan
+            has = plan & (self.plan_patient >= 0)
+            choice = np.where(has, self.plan_patient, choice)
+            zone = self.plan_cell == f.slot_cells[:, :n]
+            home = plan & ~has & zone
+            plan_wait = plan & ~has & ~zone
+            choice = np.where(home, self.land, choice)
+            wait_home_plan = home & pending[:, None]
+        else:
+            wait_home_plan = np.zeros_like(plan_wait)
         slot = np.minimum(choice, m - 1)
         active = s.status[np.arange(b)[:, None], slot] == _ACTIVE
         serve = (choice < m) & active & ~self.returning
-        pending = (s.status == _PENDING).any(axis=1)
         land = self.returning | ((choice == self.land) & ~pending[:, None])
-        wait_home = (choice == self.land) & ~land & self.home_waits
-        stage = (choice > m) & (choice < self.land) & ~land
+        wait_home = (choice == self.land) & ~land & (self.home_waits | wait_home_plan)
+        stage = (choice > m) & (choice < m + 1 + self.k) & ~land
+        plan_wait &= ~land
         # target slots of the follower: own zone i, patient N + j, stage N + M + k,
         # own cell at the last decision N + M + K + i (a served patient or a refused land
-        # holds there too)
+        # holds there too), the plan's waiting cell N + M + K + N + i
         hold_slot = n + m + self.k + np.arange(n)[None, :]
         target = np.where(serve, n + slot, np.where(stage, n + m + choice - m - 1, hold_slot))
+        target = np.where(plan_wait, hold_slot + n, target)
         target = np.where(land | wait_home, np.arange(n)[None, :], target)
         cell = f.slot_cells[np.arange(b)[:, None], target]
         nbr = f.neighbours(here)

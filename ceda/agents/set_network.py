@@ -11,7 +11,7 @@ patients and stages), does not depend on the partners' order, and any number of 
 stages and partners fits the same weights.
 
 Output order per drone, as :class:`~ceda.agents.positions.PositionActions`: ``M`` patients,
-hold, ``K`` stages, land.
+hold, ``K`` stages (the last one "follow the plan" in a ``plan`` network), land.
 """
 
 from __future__ import annotations
@@ -27,16 +27,19 @@ def _mlp(i: int, d: int, o: int) -> nn.Sequential:
 
 
 class SetQNetwork(nn.Module):
-    def __init__(self, d: int = 64, heads: int = 4, mix: bool = True) -> None:
+    def __init__(self, d: int = 64, heads: int = 4, mix: bool = True, plan: bool = False) -> None:
         """``mix``: the transformer block among tokens (without it, each choice token
-        sees the others only through the drone's pooled context: DeepSets-like)."""
+        sees the others only through the drone's pooled context: DeepSets-like);
+        ``plan``: the last stage token is the planner's target ("follow the plan",
+        :class:`~ceda.agents.positions.PositionActions`), marked by a kind code of its own."""
         super().__init__()
-        self.d, self.heads, self.mix = d, heads, mix
+        self.d, self.heads, self.mix, self.plan = d, heads, mix, plan
         self.me = _mlp(F_ME, d, d)
         self.patient = _mlp(F_PATIENT, d, d)
         self.stage = _mlp(F_STAGE, d, d)
         self.partner = _mlp(F_PARTNER, d, d)
-        self.kind = nn.Parameter(torch.zeros(3, d))  # patient, stage, partner type codes
+        # type codes: patient, stage, partner (and the plan token)
+        self.kind = nn.Parameter(torch.zeros(4 if plan else 3, d))
         self.norm1 = nn.LayerNorm(d)
         self.attn = nn.MultiheadAttention(d, heads, batch_first=True)
         self.norm2 = nn.LayerNorm(d)
@@ -60,10 +63,13 @@ class SetQNetwork(nn.Module):
         m, k, p = patients.shape[-2], stages.shape[-2], partners.shape[-2]
         flat = lead.numel() if len(lead) else 1
         e_me = self.me(me.reshape(flat, me.shape[-1]))
+        stage_kind = self.kind[1].expand(k, -1)
+        if self.plan:
+            stage_kind = torch.cat([stage_kind[:-1], self.kind[3:4]], dim=0)
         toks = torch.cat(
             [
                 self.patient(patients.reshape(flat, m, patients.shape[-1])) + self.kind[0],
-                self.stage(stages.reshape(flat, k, stages.shape[-1])) + self.kind[1],
+                self.stage(stages.reshape(flat, k, stages.shape[-1])) + stage_kind,
                 self.partner(partners.reshape(flat, p, partners.shape[-1])) + self.kind[2],
             ],
             dim=1,

@@ -63,11 +63,19 @@ class SetPolicy:
         decide_every: int = 10,
         calm_stages: bool = False,
         home_waits: bool = False,
+        planner: str = "",
     ) -> None:
         """``calm_stages``: staging and hold cells avoid wind cells; ``home_waits``: "land"
-        while patients are to come waits by the own zone
+        while patients are to come waits by the own zone; ``planner``: the scheduler
+        whose target is the "follow the plan" choice (a ``plan`` network only)
         (:class:`~ceda.agents.positions.PositionActions`); a checkpoint says which its
         network was trained with."""
+        if bool(planner) != net.plan:
+            raise CedaError(
+                f"planner {planner!r} does not fit the network: it "
+                f"{'has' if net.plan else 'has no'} plan token"
+            )
+        self.planner = planner
         if execution not in EXECUTIONS:
             raise CedaError(f"execution {execution!r} is unknown: choose one of {EXECUTIONS}")
         for g in ablate:
@@ -111,6 +119,7 @@ class SetPolicy:
             decide_every=int(data.get("decide_every", 10)),
             calm_stages=bool(data.get("calm_stages", False)),
             home_waits=bool(data.get("home_waits", False)),
+            planner=str(data.get("planner", "")),
         )
 
     # ------------------------------------------------------------------ episode
@@ -124,6 +133,7 @@ class SetPolicy:
                 cfg.low_battery / cfg.battery_capacity,
                 calm=self.calm_stages,
                 home_waits=self.home_waits,
+                planner=self.planner,
             )
             self.choice = np.full((env.num_envs, env.num_drones), cfg.num_patients, np.int64)
             worlds = None
@@ -132,7 +142,7 @@ class SetPolicy:
         self.clock.reset(worlds)
         w = np.arange(env.num_envs) if worlds is None else np.asarray(worlds, np.int64)
         self.choice[w] = self.space.hold
-        truth = PartnerView.truth(env, self.choice)
+        truth = PartnerView.truth(env, self.space.effective(self.choice))
         if self.view is None or worlds is None or self.view.cell.shape[0] != env.num_envs:
             self.view = truth
         else:
@@ -140,7 +150,8 @@ class SetPolicy:
                 getattr(self.view, f)[w] = getattr(truth, f)[w]
 
     def _partner_view(self, env: VecDroneDeliveryEnv) -> PartnerView:
-        truth = PartnerView.truth(env, self.choice)
+        assert self.space is not None
+        truth = PartnerView.truth(env, self.space.effective(self.choice))
         if self.execution == "centralized":
             return truth
         assert self.view is not None
@@ -216,7 +227,12 @@ def set_sizes(data: dict[str, Any], path: str | Path) -> dict[str, Any]:
             f"checkpoint {str(path)!r} is not a token-set CEDA network (kind "
             f"{data.get('kind', 'q-network')!r}); load it with --policy PATH as a ceda one"
         )
-    return {"d": int(data["d"]), "heads": int(data["heads"]), "mix": bool(data.get("mix", True))}
+    return {
+        "d": int(data["d"]),
+        "heads": int(data["heads"]),
+        "mix": bool(data.get("mix", True)),
+        "plan": bool(data.get("planner", "")),
+    }
 
 
 def set_payload(net: SetQNetwork, extra: dict[str, Any]) -> dict[str, Any]:
@@ -226,6 +242,7 @@ def set_payload(net: SetQNetwork, extra: dict[str, Any]) -> dict[str, Any]:
         "d": net.d,
         "heads": net.heads,
         "mix": net.mix,
+        "planner": extra.get("planner", ""),
         "model": net.state_dict(),
         **extra,
     }

@@ -354,13 +354,22 @@ def _execution(cfg: SetTrainConfig) -> dict[str, Any]:
     }
 
 
-def start_from(net: SetQNetwork, path: str | Path) -> None:
-    """Load the weights of token-set checkpoint ``path`` into ``net`` (same sizes)."""
+def start_from(net: SetQNetwork, path: str | Path, widen: bool = False) -> None:
+    """Load the weights of token-set checkpoint ``path`` into ``net`` (same sizes).
+    ``widen``: a network without the plan token may start one with it (the plan's kind
+    code starts as the stages', so the plan token starts as one more stage)."""
     data = load_checkpoint(path)
-    diff = differences({"d": net.d, "heads": net.heads, "mix": net.mix}, set_sizes(data, path))
+    sizes = set_sizes(data, path)
+    state = data["model"]
+    if widen and net.plan and not sizes["plan"]:
+        sizes["plan"] = True
+        state = dict(state)
+        state["kind"] = torch.cat([state["kind"], state["kind"][1:2]], dim=0)
+    mine = {"d": net.d, "heads": net.heads, "mix": net.mix, "plan": net.plan}
+    diff = differences(mine, sizes)
     if diff:
         raise CheckpointError(f"--init {str(path)!r} does not fit this run: " + "; ".join(diff))
-    net.load_state_dict(data["model"])
+    net.load_state_dict(state)
 
 
 def play_round(cfg, world, seeds, policy, target, opt, buf, c, rng, eps) -> dict[str, Any]:

@@ -165,8 +165,35 @@ def tokens(env: VecDroneDeliveryEnv, space: PositionActions, view: PartnerView) 
     stg[..., 3] = _clip(st_near / (w + h))
     stg[..., 4] = st_claim
 
+    if space.planner is not None:
+        stg = np.concatenate([stg, _plan_token(env, space, pcell, airborne_p)[:, :, None]], 2)
     part = _partner_tokens(env, space, pcell, plan, pchoice, pbattery)
     return Tokens(me, pt, mask, stg, part, np.ones((b, n, max(n - 1, 0)), bool))
+
+
+def _plan_token(
+    env: VecDroneDeliveryEnv, space: PositionActions, pcell: np.ndarray, airborne_p: np.ndarray
+) -> np.ndarray:
+    """``[B, N, F_STAGE]``: each drone's "follow the plan" token, a stage token of the
+    planner's target for it (offset, steps for the drone and its nearest partner; the
+    claimed flag is 0: plans do not collide). The network tells it from the stages by a
+    kind code of its own."""
+    s, cfg, f = env.state, env.cfg, space.follower
+    assert f is not None
+    b, n = s.landed.shape
+    w, scale = cfg.width, float(max(cfg.width, cfg.height))
+    slots = n + space.m + space.k + n + np.arange(n)  # the plan cells' follower slots
+    v = f.values("steps", np.repeat(np.arange(b), n), np.tile(slots, b), pcell.reshape(b * n, n))
+    v = v.reshape(b, n, n)
+    near = np.full((b, n), np.inf)
+    if n > 1:
+        near = np.where(airborne_p, v[:, :, 1:], np.inf).min(axis=2)
+    tok = np.zeros((b, n, F_STAGE), np.float32)
+    tok[..., 0] = (space.plan_cell % w - s.pos[..., 0]) / scale
+    tok[..., 1] = (space.plan_cell // w - s.pos[..., 1]) / scale
+    tok[..., 2] = _clip(v[:, :, 0] / (w + cfg.height))
+    tok[..., 3] = _clip(near / (w + cfg.height))
+    return tok
 
 
 def _partner_tokens(
@@ -191,6 +218,6 @@ def _partner_tokens(
         part[..., 3] = plan[:, :, 1:]
         c = pchoice[:, :, 1:]
         part[..., 4] = c < space.m
-        part[..., 5] = (c >= space.m) & (c < space.land)
+        part[..., 5] = (c >= space.m) & (c < space.land)  # "follow the plan" counts here
         part[..., 6] = c == space.land
     return part

@@ -27,6 +27,17 @@ def train_imitate_cmd(
     expert: Annotated[
         str, typer.Option(help="Whose decisions are imitated: oracle, pyvrp+relocate, ...")
     ] = "oracle",
+    planner: Annotated[
+        str,
+        typer.Option(
+            help='A scheduler whose target is one more choice, "follow the plan" '
+            "(smart_nnpw+relocate; empty: none)."
+        ),
+    ] = "",
+    fallback: Annotated[
+        str,
+        typer.Option(help="Who labels the drones the expert leaves idle (without --planner)."),
+    ] = "smart_nnpw+relocate",
     init: Annotated[
         Path | None, typer.Option(help="Start from this token-set checkpoint's weights.")
     ] = None,
@@ -66,6 +77,8 @@ def train_imitate_cmd(
                 jobs_per_round=jobs,
                 episodes_per_job=episodes_per_job,
                 expert=expert,
+                planner=planner,
+                fallback=fallback,
                 init="" if init is None else str(init),
                 workers=workers,
                 backend=backend,

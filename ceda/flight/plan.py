@@ -54,12 +54,20 @@ def position_plan(env: VecDroneDeliveryEnv, decision: Any, space: Any) -> Plan |
         return None
     w = env.cfg.width
     zones = env.zones[:, 1] * w + env.zones[:, 0]
+    follow = np.zeros(n, dtype=bool)
+    if getattr(space, "planner", None) is not None:  # "follow the plan", as to_moves reads it
+        plan = d == space.plan
+        has = plan & (space.plan_patient[0] >= 0)
+        d = np.where(has, space.plan_patient[0], d)
+        home = plan & ~has & (space.plan_cell[0] == zones)
+        d = np.where(home, space.land, d)
+        follow = plan & ~has & ~home
     slot = np.minimum(d, m - 1)
     returning = space.returning[0].astype(bool)
     serve = (d < m) & (s.status[0, slot] == PatientStatus.ACTIVE) & ~returning
     pending = bool((s.status[0] == PatientStatus.PENDING).any())
     land = returning | ((d == space.land) & (not pending))
-    stage = (d > m) & (d < space.land) & ~land
+    stage = (d > m) & (d < m + 1 + k) & ~land
     patient = s.roster.cell[0, slot]
     stage_cell = space.stages[0, np.clip(d - m - 1, 0, k - 1)]
     target = np.where(
@@ -67,6 +75,8 @@ def position_plan(env: VecDroneDeliveryEnv, decision: Any, space: Any) -> Plan |
         patient[:, 1] * w + patient[:, 0],
         np.where(stage, stage_cell, space.anchor[0]),
     )
+    if follow.any():
+        target = np.where(follow & ~land, space.plan_cell[0], target)
     target = np.where(land, zones, target).astype(np.int64)
     target = np.where(s.landed[0], -1, target)
     return Plan(target, np.zeros(n, dtype=bool), ~serve & ~land)
