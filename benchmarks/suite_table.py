@@ -92,13 +92,15 @@ def versus_table(doc: dict, name: str) -> list[str]:
         half = (diff["ci95_high"] - diff["ci95_low"]) / 2
         # the share of the gap from the best online policy to the oracle closed (< 0: below)
         gap = doc["calibration"][s]["gap"]["mean"]
-        closed.append(diff["mean"] / gap if gap else float("nan"))
+        closed.append(diff["mean"] / gap if gap >= 0.01 else float("nan"))  # no gap to close
         lines.append(
             f"| `{s}` | {ci(res[name]['summary']['eta'])} | {best} "
             f"| {ci(res[best]['summary']['eta'])} | {diff['mean']:+.3f} ± {half:.3f} "
-            f"| {ci(up)} | {closed[-1]:+.0%} |"
+            f"| {ci(up)} | {'n/a' if closed[-1] != closed[-1] else f'{closed[-1]:+.0%}'} |"
         )
-    lines.append(f"| mean | | | | | | {sum(closed) / len(closed):+.0%} |")
+    real = [c for c in closed if c == c]
+    if real:
+        lines.append(f"| mean | | | | | | {sum(real) / len(real):+.0%} |")
     return lines
 
 

@@ -202,7 +202,7 @@ def test_list_says_what_each_policy_reads():
     result = runner.invoke(app, ["evaluate", "--list"])
     assert result.exit_code == 0, result.output
     said = {line.split()[0]: line.split(" reads ", 1)[1] for line in result.output.splitlines()}
-    assert set(said) == {*available(), "ceda", "ceda-paper", "ceda-targets"}
+    assert set(said) == {*available(), "ceda", "ceda-paper", "ceda-targets", "ceda-plan"}
     assert said["oracle"] == said["oracle_ortools"] == READS["roster"]
     assert said["pyvrp_msa"] == said["smart_nnpw+relocate"] == READS["spawn"]
     assert said["smart_edf"] == said["pyvrp"] == said["ceda"] == READS["state"]

@@ -19,20 +19,21 @@ from ceda.policies.resolve import SHIPPED, resolve_policy, shipped_checkpoint
 SEEDS = 8  # baseline episodes 0..7
 
 
-@pytest.mark.parametrize("name", ["ceda", "ceda-targets"])
+@pytest.mark.parametrize("name", ["ceda", "ceda-targets", "ceda-plan"])
 def test_the_shipped_checkpoints_are_small_and_load_with_weights_only(name):
     path = shipped_checkpoint(name)
     assert path == SHIPPED[name] and path.stat().st_size < 5 * 2**20
     data = load_checkpoint(path)  # torch.load(weights_only=True) inside
-    if name == "ceda":
+    if name in ("ceda", "ceda-plan"):
         assert data["kind"] == "set"
+        assert data.get("planner", "") == ("smart_nnpw+relocate" if name == "ceda-plan" else "")
     else:
         assert data["config"]["action_space"] == "targets"
         assert data["signature"]["num_actions"] == EnvConfig().num_patients + 2
 
 
 @pytest.mark.parametrize("execution", ["centralized", "decentralized"])
-@pytest.mark.parametrize("name", ["ceda", "ceda-targets"])
+@pytest.mark.parametrize("name", ["ceda", "ceda-targets", "ceda-plan"])
 def test_the_shipped_policies_still_deliver_and_land(name, execution):
     cfg = EnvConfig.scenario("baseline")
     policy = resolve_policy(name, cfg, execution)

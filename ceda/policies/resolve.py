@@ -20,11 +20,15 @@ SHIPPED = {
     # the paper's algorithm on primitive moves, guided preset (docs/model-card.md,
     # "ceda-paper"), N = 2 and M = 8 only
     "ceda-paper": Path(__file__).with_name("shipped") / "ceda_paper.pt",
+    # the token-set network with the "follow the plan" choice (smart_nnpw+relocate's
+    # target), taught by the oracle (DAgger; docs/ceda-plan.md), any N and M
+    "ceda-plan": Path(__file__).with_name("shipped") / "ceda_plan.pt",
 }
 
 
 def shipped_checkpoint(name: str) -> Path:
-    """The checkpoint file of a shipped policy (``ceda``, ``ceda-targets``, ``ceda-paper``)."""
+    """The checkpoint file of a shipped policy (``ceda``, ``ceda-targets``, ``ceda-paper``,
+    ``ceda-plan``)."""
     if name not in SHIPPED:
         raise CedaError(f"{name!r} is not a shipped policy: choose one of {', '.join(SHIPPED)}")
     path = SHIPPED[name]
