@@ -41,7 +41,12 @@ def _eta(doc: dict, world: str, policy: str) -> np.ndarray:
     return np.array([1.0 if r["eta"] is None else r["eta"] for r in eps], dtype=np.float64)
 
 
-def report(doc: dict[str, Any], policy: str, floor: str = "naive_nnpw") -> dict[str, Any]:
+def report(
+    doc: dict[str, Any],
+    policy: str,
+    floor: str = "naive_nnpw",
+    caps: tuple[int, int, int] | None = None,
+) -> dict[str, Any]:
     if policy not in doc["policies"]:
         raise SystemExit(f"error: {policy!r} did not run in this suite: {doc['policies']}")
     online = [p for p in doc["policies"] if p in ONLINE and p != policy]
@@ -74,6 +79,17 @@ def report(doc: dict[str, Any], policy: str, floor: str = "naive_nnpw") -> dict[
         "inside_core": [r for r in rows if not r["outside_core"]],
         "outside_core": [r for r in rows if r["outside_core"]],
     }
+    if caps is not None:  # a policy trained on the suite's ranges up to caps (M, N, horizon)
+        fields = {w["name"]: w["fields"] for w in json.loads(WORLDS.read_text())["worlds"]}
+
+        def beyond(r: dict[str, Any]) -> bool:
+            f = fields[r["world"]]
+            return bool(
+                f["num_patients"] > caps[0] or f["num_drones"] > caps[1] or f["horizon"] > caps[2]
+            )
+
+        groups["within_caps"] = [r for r in rows if not beyond(r)]
+        groups["beyond_caps"] = [r for r in rows if beyond(r)]
     summary = {}
     for name, rs in groups.items():
         x = np.array([r["minus_best"]["mean"] for r in rs])
@@ -160,9 +176,10 @@ def figure(rep: dict[str, Any], path: Path) -> None:
         if set(rep["online"]) >= set(ONLINE) - {rep["policy"]}
         else "the best of " + ", ".join(rep["online"])
     )
-    fig.suptitle(
-        f"random suite: {len(rows)} worlds, {rep['episodes']} episodes each; against {among}"
-    )
+    import textwrap  # a long list of planners wraps rather than running off the figure
+
+    title = f"random suite: {len(rows)} worlds, {rep['episodes']} episodes each; against {among}"
+    fig.suptitle("\n".join(textwrap.wrap(title, 110)), fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -176,14 +193,28 @@ def main() -> None:
     ap.add_argument("--floor", default="naive_nnpw")
     ap.add_argument("--figure", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument(
+        "--caps",
+        default=None,
+        help="M,N,HORIZON: also split the worlds at these caps (a policy trained on the "
+        "suite's ranges up to them, as ceda-plan: 48,12,900)",
+    )
     a = ap.parse_args()
+    caps = None
+    if a.caps:
+        try:
+            m, n, h = (int(x) for x in a.caps.split(","))
+        except ValueError:
+            msg = f"error: --caps {a.caps!r} must be three integers M,N,HORIZON"
+            raise SystemExit(msg) from None
+        caps = (m, n, h)
     try:
         doc = json.loads(a.suite_json.read_text())
     except (OSError, ValueError) as exc:
         raise SystemExit(f"error: cannot read {str(a.suite_json)!r}: {exc}") from None
     if doc.get("suite") != "random":
         raise SystemExit(f"error: {str(a.suite_json)!r} is not a `--suite random` result")
-    rep = report(doc, a.policy, a.floor)
+    rep = report(doc, a.policy, a.floor, caps)
     print(markdown(rep))
     if a.figure:
         figure(rep, a.figure)
