@@ -250,3 +250,32 @@ def test_cli_refuses_bad_input_in_one_line(tmp_path) -> None:
     r = runner.invoke(app, ["train-imitate", "--out", str(tmp_path / "r"), "--init", str(bad)])
     assert r.exit_code == 2 and "is not a checkpoint" in r.output
     assert not (tmp_path / "r").exists()  # nothing made for a refused run
+
+
+def test_ctrl_c_says_how_to_resume(tmp_path, monkeypatch) -> None:
+    """Interrupted after a checkpoint: the resume command; before one: nothing to resume."""
+    import ceda.agents.imitation as imitation
+    from ceda.cli.main import app
+
+    def stop(cfg, out, resume=False, quiet=True):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(imitation, "train_imitation", stop)
+    runner = CliRunner()
+    r = runner.invoke(app, ["train-imitate", "--out", str(tmp_path / "a")])
+    assert r.exit_code == 130 and "nothing to resume" in r.output
+    import json
+    from dataclasses import asdict
+
+    run = tmp_path / "b"
+    run.mkdir()
+    (run / "checkpoint.pt").write_bytes(b"")
+    (run / "config.json").write_text(json.dumps(asdict(ImitationConfig())))
+    r = runner.invoke(app, ["train-imitate", "--out", str(run), "--resume"])
+    assert r.exit_code == 130 and f"--resume --out {run}" in r.output
+    r = runner.invoke(app, ["train-imitate", "--out", str(run)])
+    assert r.exit_code == 2 and "already holds a run" in r.output
+    (run / "config.json").write_text("{not json")
+    r = runner.invoke(app, ["train-imitate", "--out", str(run), "--resume"])
+    assert r.exit_code == 2 and "is not a run's config" in r.output
+    assert "Traceback" not in r.output

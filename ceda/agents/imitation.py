@@ -488,7 +488,7 @@ def train_imitation(
         out.mkdir(parents=True, exist_ok=True)
         meta = {"init": cfg.init, "sha256_16": file_digest(cfg.init)} if cfg.init else {}
         write_text_atomic(out / "config.json", json.dumps(asdict(cfg) | meta, indent=1) + "\n")
-    log = _open_log(out / "rounds.csv", ROUND_COLUMNS, resume, c.rounds_done)
+    log = RoundLog(out / "rounds.csv", ROUND_COLUMNS, resume, c.rounds_done)
     if cfg.backend == "ray":
         backend: Any = RayBackend(None, cfg.workers, fn=labels_job)
     elif cfg.workers == 1:
@@ -646,7 +646,7 @@ ROUND_COLUMNS = (
 )
 
 
-class _open_log:
+class RoundLog:
     """``rounds.csv``, cut back on a resume to the rounds the checkpoint covers."""
 
     def __init__(self, path: Path, columns: tuple[str, ...], resume: bool, done: int) -> None:

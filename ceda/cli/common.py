@@ -128,3 +128,13 @@ def json_clean(value: object) -> object:
     if isinstance(value, list):
         return [json_clean(v) for v in value]
     return value
+
+
+def interrupted(out: Path) -> NoReturn:
+    """Ctrl-C during a training run: say how to continue it (or that nothing was saved),
+    exit 130."""
+    if (out / "checkpoint.pt").is_file():
+        typer.echo(f"interrupted: continue from the last checkpoint with --resume --out {out}")
+    else:
+        typer.echo("interrupted before the first checkpoint: nothing to resume")
+    raise typer.Exit(130)

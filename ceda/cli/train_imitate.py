@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from ceda.cli.common import check_checkpoint_file, check_output_dir, fail
+from ceda.cli.common import check_checkpoint_file, check_output_dir, fail, interrupted
 from ceda.errors import CedaError
 
 
@@ -61,7 +61,14 @@ def train_imitate_cmd(
         if resume:
             if not (out / "checkpoint.pt").is_file():
                 raise CedaError(f"cannot resume: {str(out / 'checkpoint.pt')!r} does not exist")
-            data = json.loads((out / "config.json").read_text())
+            saved = out / "config.json"
+            try:
+                data = json.loads(saved.read_text())
+            except (OSError, ValueError) as exc:
+                msg = f"cannot resume: {str(saved)!r} is not a run's config: {exc}"
+                raise CedaError(msg) from None
+            if not isinstance(data, dict):
+                raise CedaError(f"cannot resume: {str(saved)!r} does not hold a config")
             data = {k: v for k, v in data.items() if k not in ("sha256_16",)}
             data |= {"rounds": rounds, "minutes": minutes, "workers": workers}
             cfg = from_dict(ImitationConfig, data)
@@ -85,11 +92,7 @@ def train_imitate_cmd(
             )
         c = train_imitation(cfg, out, resume=resume, quiet=quiet)
     except KeyboardInterrupt:
-        if (out / "checkpoint.pt").is_file():
-            typer.echo(f"interrupted: continue from the last checkpoint with --resume --out {out}")
-        else:
-            typer.echo("interrupted before the first checkpoint: nothing to resume")
-        raise typer.Exit(130) from None
+        interrupted(out)
     except CedaError as exc:
         fail(exc)
     typer.echo(

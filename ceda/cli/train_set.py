@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from ceda.cli.common import check_checkpoint_file, check_output_dir, fail
+from ceda.cli.common import check_checkpoint_file, check_output_dir, fail, interrupted
 from ceda.errors import CedaError
 
 
@@ -149,11 +149,7 @@ def train_set_cmd(
         cfg = _resumed_config(opts) if resume else _fresh_config(opts)
         c = train_set(cfg, out, resume=resume, quiet=quiet)
     except KeyboardInterrupt:
-        if (out / "checkpoint.pt").is_file():
-            typer.echo(f"interrupted: continue from the last checkpoint with --resume --out {out}")
-        else:
-            typer.echo("interrupted before the first checkpoint: nothing to resume")
-        raise typer.Exit(130) from None
+        interrupted(out)
     except CedaError as exc:
         fail(exc)
     typer.echo(
