@@ -135,12 +135,19 @@ def test_aggregate_keeps_the_newest_rows() -> None:
 
 
 def _spec(model: str = "") -> dict:
-    return {"env": SMALL.to_dict(), "seeds": [11, 12], "model": model, "expert": "oracle"}
+    return {
+        "kind": "labels",
+        "env": SMALL.to_dict(),
+        "seeds": [11, 12],
+        "model": model,
+        "expert": "oracle",
+    }
 
 
 def test_label_jobs_are_identical_on_every_backend(tmp_path) -> None:
-    """The same label jobs in this process, in a process pool and in Ray give the same
-    rows bit for bit (and the expert-flown and network-flown jobs differ)."""
+    """The same label jobs (the backends' own ``execute``, kind ``labels``) in this process,
+    in a process pool and in Ray give the same rows bit for bit (and the expert-flown and
+    network-flown jobs differ)."""
     from ceda.agents.checkpoint import save_checkpoint
     from ceda.agents.set_policy import set_payload
     from ceda.experiments.backends import LocalBackend, RayBackend, SerialBackend
@@ -149,8 +156,9 @@ def test_label_jobs_are_identical_on_every_backend(tmp_path) -> None:
     model = tmp_path / "net.pt"
     save_checkpoint(model, set_payload(SetQNetwork(mix=False), {"decide_every": 10}))
     specs = [_spec(), _spec(str(model))]
-    serial = [o.result for o in SerialBackend(fn=labels_job).run(specs)]
-    pool = LocalBackend(2, fn=labels_job)
+    serial = [o.result for o in SerialBackend().run(specs)]
+    assert serial[0]["rows"]["me"].shape == labels_job(specs[0])["rows"]["me"].shape
+    pool = LocalBackend(2)
     try:
         local = sorted(pool.run(specs), key=lambda o: o.index)
     finally:
@@ -161,7 +169,7 @@ def test_label_jobs_are_identical_on_every_backend(tmp_path) -> None:
     except ImportError:
         ray_backend = None
     else:
-        ray_backend = RayBackend(None, 2, fn=labels_job)
+        ray_backend = RayBackend(None, 2)
     if ray_backend is not None:
         try:
             runs["ray"] = [o.result for o in sorted(ray_backend.run(specs), key=lambda o: o.index)]

@@ -370,7 +370,8 @@ def labelled_episodes(
 
 
 def labels_job(spec: dict[str, Any]) -> dict[str, Any]:
-    """The backends' ``labels`` job: ``env`` (an EnvConfig dict), ``seeds``, ``model`` (a
+    """The backends' ``labels`` job (:func:`ceda.experiments.jobs.execute` dispatches
+    ``kind = "labels"`` here): ``env`` (an EnvConfig dict), ``seeds``, ``model`` (a
     token-set checkpoint path whose network flies, or ``""``: the expert flies),
     ``expert``, ``fallback`` (``""``: none) and ``decide_every``. Returns
     :func:`labelled_episodes`'s result (NumPy arrays: these results are not cached as
@@ -489,12 +490,13 @@ def train_imitation(
         meta = {"init": cfg.init, "sha256_16": file_digest(cfg.init)} if cfg.init else {}
         write_text_atomic(out / "config.json", json.dumps(asdict(cfg) | meta, indent=1) + "\n")
     log = RoundLog(out / "rounds.csv", ROUND_COLUMNS, resume, c.rounds_done)
+    # the label jobs are a kind of the backends' own job function (``execute``)
     if cfg.backend == "ray":
-        backend: Any = RayBackend(None, cfg.workers, fn=labels_job)
+        backend: Any = RayBackend(None, cfg.workers)
     elif cfg.workers == 1:
-        backend = SerialBackend(fn=labels_job)
+        backend = SerialBackend()
     else:
-        backend = LocalBackend(cfg.workers, fn=labels_job)
+        backend = LocalBackend(cfg.workers)
     valid = validation_worlds(cfg, reward)
     t0, wall0 = time.perf_counter(), c.wall_s
 
@@ -515,6 +517,7 @@ def train_imitation(
                 base = 10**9 + 10**6 * cfg.seed + 10**3 * r + cfg.episodes_per_job * j
                 specs.append(
                     {
+                        "kind": "labels",
                         "env": world.to_dict(),
                         "seeds": [base + i for i in range(cfg.episodes_per_job)],
                         "model": "" if expert_flies else str(learner),

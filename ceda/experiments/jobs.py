@@ -17,7 +17,7 @@ from collections.abc import Mapping
 from typing import Any
 
 # the kinds of job :func:`execute` dispatches on
-KINDS = ("episodes", "trace", "train")
+KINDS = ("episodes", "trace", "train", "labels")
 
 
 def plain(value: Any) -> Any:
@@ -105,4 +105,8 @@ def execute(spec: Mapping[str, Any]) -> dict[str, Any]:
         return trace_job(spec)
     if kind == "train":
         return train_job(spec)
+    if kind == "labels":  # ``ceda train-imitate``'s labelled episodes (NumPy results)
+        from ceda.agents.imitation import labels_job
+
+        return labels_job(dict(spec))
     raise ValueError(f"job kind {kind!r} is unknown: choose one of {', '.join(KINDS)}")
