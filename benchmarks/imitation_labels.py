@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from ceda.agents.checkpoint import load_checkpoint
-from ceda.agents.imitation import M_PAD
+from ceda.agents.labels import M_PAD
 from ceda.agents.set_network import SetQNetwork
 from ceda.agents.set_policy import set_sizes
 from ceda.agents.tokens import Tokens

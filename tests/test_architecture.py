@@ -72,6 +72,7 @@ UPWARD: dict[tuple[str, str], str] = {
     ),
     ("ceda.experiments.jobs", "ceda.agents.config"): "the multi-seed `ceda train` job",
     ("ceda.experiments.jobs", "ceda.agents.train"): "the multi-seed `ceda train` job",
+    ("ceda.experiments.jobs", "ceda.agents.labels"): "`ceda train-imitate`'s label jobs",
     ("ceda.experiments.suite", "ceda.cli.tables"): (
         "`ceda evaluate --suite` prints its one table with the CLI's table helper"
     ),

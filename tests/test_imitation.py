@@ -9,15 +9,8 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from ceda.agents.imitation import (
-    Aggregate,
-    ImitationConfig,
-    fy_loss,
-    label_sets,
-    labelled_episodes,
-    labels_job,
-    train_imitation,
-)
+from ceda.agents.imitation import Aggregate, ImitationConfig, fy_loss, train_imitation
+from ceda.agents.labels import label_sets, labelled_episodes, labels_job
 from ceda.agents.set_network import SetQNetwork
 from ceda.agents.set_policy import SetPolicy
 from ceda.agents.worlds import scenario_config

@@ -106,7 +106,7 @@ def execute(spec: Mapping[str, Any]) -> dict[str, Any]:
     if kind == "train":
         return train_job(spec)
     if kind == "labels":  # ``ceda train-imitate``'s labelled episodes (NumPy results)
-        from ceda.agents.imitation import labels_job
+        from ceda.agents.labels import labels_job
 
         return labels_job(dict(spec))
     raise ValueError(f"job kind {kind!r} is unknown: choose one of {', '.join(KINDS)}")
