@@ -353,9 +353,11 @@ def _collect(backend: Any, specs: list[dict], agg: Aggregate, c: ImitationCounte
             raise RuntimeError(f"label job {o.index} failed: {o.error}")
         results[o.index] = o.result
     agree, etas, learner_etas = [], [], []
+    rows = [res["rows"] for res in results if res is not None and res["rows"]]
+    if rows:  # one concatenation a round, in job order (not one copy of the aggregate a job)
+        agg.add({k: np.concatenate([r[k] for r in rows]) for k in rows[0]})
     for spec, res in zip(specs, results, strict=True):
         assert res is not None
-        agg.add(res["rows"])
         c.rows += len(res["agree"])
         c.episodes += len(res["records"])
         if spec["model"]:

@@ -159,7 +159,8 @@ def labelled_episodes(
     obs = env.reset_worlds(list(range(b)), seeds)
     expert = resolve_policy(expert_name, world)
     expert.reset(env)
-    fallback = resolve_policy(fallback_name, world) if fallback_name else None
+    # with a planner the plan labels the idle drones (label_sets): no fallback to run
+    fallback = resolve_policy(fallback_name, world) if fallback_name and not planner else None
     if fallback is not None:
         fallback.reset(env)
     flies_expert = net is None
